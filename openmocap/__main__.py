@@ -1,0 +1,5 @@
+import sys
+
+from openmocap.cli import main
+
+sys.exit(main())

@@ -1,0 +1,96 @@
+"""Replaying a recorded take's camera: a folder of PNGs or a video file."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from openmocap.cameras.base import Camera
+from openmocap.errors import InputError
+from openmocap.take import Take
+from openmocap.types import Frame
+
+
+class PlaybackCamera(Camera):
+    """One camera of a take, frame by frame, as fast as it decodes.
+
+    ``decode_seconds`` accumulates the time spent reading and decoding, so
+    that throughput can be reported with decoding counted apart.
+    """
+
+    def __init__(self, take: Take, name: str, n_frames: int | None = None) -> None:
+        self.take = take
+        self.name = name
+        self.rate = take.rate
+        self.n_frames = take.n_frames if n_frames is None else min(n_frames, take.n_frames)
+        self.source = take.sources[name]
+        self.decode_seconds = 0.0
+        self._index = 0
+        self._files = take.frame_files(name) if self.source.is_dir() else None
+        self._video: cv2.VideoCapture | None = None
+        self.size = self._probe_size()
+
+    def _probe_size(self) -> tuple[int, int]:
+        if self._files is not None:
+            image = self._read_png(0)
+        else:
+            self.open()
+            image = self._read_video()
+            self.close()
+        return int(image.shape[1]), int(image.shape[0])
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def open(self) -> None:
+        self._index = 0
+        if self._files is None:
+            self._video = cv2.VideoCapture(str(self.source))
+            if not self._video.isOpened():
+                raise InputError(self.source, "OpenCV cannot open this video")
+
+    def close(self) -> None:
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+
+    def grab(self) -> Frame | None:
+        if self._index >= self.n_frames:
+            return None
+        start = time.perf_counter()
+        if self._files is not None:
+            image = self._read_png(self._index)
+        else:
+            if self._video is None:
+                self.open()
+            image = self._read_video()
+        self.decode_seconds += time.perf_counter() - start
+        frame = Frame(self.name, self._index, self._index / self.rate, image)
+        self._index += 1
+        return frame
+
+    def _read_png(self, index: int) -> np.ndarray:
+        path = self._files[index]  # type: ignore[index]
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise InputError(path, "cannot decode this PNG (corrupt or not an image)")
+        return _to_gray8(image, path)
+
+    def _read_video(self) -> np.ndarray:
+        assert self._video is not None
+        ok, image = self._video.read()
+        if not ok or image is None:
+            raise InputError(self.source, f"cannot decode video frame {self._index}")
+        return _to_gray8(image, self.source)
+
+
+def _to_gray8(image: np.ndarray, where: object) -> np.ndarray:
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise InputError(str(where), f"unsupported pixel type {image.dtype}")
+    return image

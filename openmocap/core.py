@@ -1,0 +1,140 @@
+"""The core object: cameras, calibration, labels, settings and algorithms, and a run.
+
+The GUI and the command line drive the same :class:`Core`; nothing here
+imports Qt.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from openmocap.calibration.camera import Calibration
+from openmocap.cameras.base import Camera
+from openmocap.controllers import (
+    CameraResult,
+    CaptureController,
+    Signals,
+    StageTimes,
+    VideoController,
+)
+from openmocap.errors import InputError
+from openmocap.labels.labels_file import Labels, label_names
+from openmocap.output.base import MarkerWriter
+from openmocap.plugins import load_class
+from openmocap.settings import Settings
+from openmocap.types import Markers3D
+
+FrameCallback = Callable[[int, Markers3D, list[CameraResult]], None]
+
+
+@dataclass
+class RunSummary:
+    frames: int
+    seconds: float
+    times: StageTimes = field(default_factory=StageTimes)
+    names: list[str] = field(default_factory=list)
+
+
+class Core:
+    """Owns the cameras and the chosen algorithms; :meth:`run` captures or processes.
+
+    ``cameras`` must match ``calibration`` by name (any order); ``labels``
+    binds names to frame 0's POIs (SPEC section 3).
+    """
+
+    def __init__(
+        self,
+        cameras: list[Camera],
+        calibration: Calibration,
+        labels: Labels,
+        settings: Settings | None = None,
+        calibration_source: str = "calibration",
+        labels_source: str = "labels",
+    ) -> None:
+        self.settings = settings or Settings()
+        missing = [c.name for c in cameras if c.name not in calibration.names]
+        if missing:
+            raise InputError(calibration_source, f"has no camera {missing[0]!r} of the take")
+        unknown = [name for name in labels if name not in [c.name for c in cameras]]
+        if unknown:
+            raise InputError(labels_source, f"labels camera {unknown[0]!r}, which the take lacks")
+        self.cameras = cameras
+        self.calibration = calibration.subset([c.name for c in cameras])
+        self.labels = labels
+        self.names = label_names(labels)
+        if not self.names:
+            raise InputError(labels_source, "no labelled POI")
+        plugins = self.settings.plugins
+        self.detector_class = load_class("detector", plugins.detector, "plugins.detector")
+        self.tracker_class = load_class("tracker", plugins.tracker, "plugins.tracker")
+        self.reconstructor_class = load_class(
+            "reconstructor", plugins.reconstructor, "plugins.reconstructor"
+        )
+        self.signals = Signals()
+        self.capture: CaptureController | None = None
+        self.videos: list[VideoController] = []
+
+    @property
+    def rate(self) -> float:
+        return self.cameras[0].rate
+
+    def stop(self) -> None:
+        """Ask a running :meth:`run` to end after the frames already grabbed."""
+        self.signals.stop.set()
+
+    def run(self, writers: list[MarkerWriter], on_frame: FrameCallback | None = None) -> RunSummary:
+        """Process every frame of every camera (until a source ends or :meth:`stop`).
+
+        On success the writers are closed; on any error they are aborted and
+        the error is raised here, in the calling thread.
+        """
+        self.signals = Signals()
+        settings = self.settings
+        self.videos = []
+        for camera in self.cameras:
+            width, height = camera.size
+            detector = self.detector_class(settings.detection)
+            tracker = self.tracker_class(settings.tracking, (width, height))
+            self.videos.append(
+                VideoController(
+                    camera,
+                    detector,
+                    tracker,
+                    self.names,
+                    self.labels.get(camera.name, {}),
+                    settings.tracking.gate_px(width, height),
+                    self.signals,
+                )
+            )
+        reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
+        self.capture = CaptureController(
+            self.videos, reconstructor, writers, self.signals, on_frame
+        )
+        start = time.perf_counter()
+        threads = [*self.videos, self.capture]
+        for thread in threads:
+            thread.start()
+        try:
+            for thread in threads:
+                while thread.is_alive():
+                    thread.join(timeout=0.2)
+        except BaseException:
+            self.signals.abort.set()
+            for thread in threads:
+                thread.join()
+            for writer in writers:
+                writer.abort()
+            raise
+        errors = [t.error for t in threads if t.error is not None]
+        if errors:
+            for writer in writers:
+                writer.abort()
+            raise errors[0]
+        for writer in writers:
+            writer.close()
+        times = StageTimes()
+        for thread in threads:
+            times.add(thread.times)
+        return RunSummary(self.capture.frames, time.perf_counter() - start, times, self.names)

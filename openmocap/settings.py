@@ -1,0 +1,168 @@
+"""Every tunable parameter, in one typed place, saved and loaded as TOML.
+
+The defaults suit markers from about 2 px to 40 px across on a 640x480
+camera. The original program's values (thesis table 5.2) are kept as the
+``"thesis"`` preset; its minimum area rejects the 2-3 px markers that a V100
+four or five metres away sees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from openmocap.errors import InputError
+
+
+@dataclass
+class DetectionSettings:
+    """Threshold -> connected components -> area filter -> centroid."""
+
+    threshold: int = 80
+    """Intensity (0-255) a pixel must exceed to belong to a blob."""
+    min_area_pct: float = 0.0006
+    """Smallest blob, percent of the image area (0.0006 % = 2 px at 640x480)."""
+    max_area_pct: float = 0.5
+    """Largest blob, percent of the image area (0.5 % = 1536 px at 640x480)."""
+    centroid: str = "weighted"
+    """``"weighted"`` (intensity above threshold, sub-pixel) or ``"binary"`` (the original's)."""
+
+    def area_limits(self, width: int, height: int) -> tuple[float, float]:
+        """(min, max) blob area in pixels for an image of this size."""
+        total = width * height
+        return self.min_area_pct / 100.0 * total, self.max_area_pct / 100.0 * total
+
+
+@dataclass
+class TrackingSettings:
+    """The per-camera alpha-beta tracker (thesis section 3.6)."""
+
+    alpha: float = 1.0
+    beta: float = 0.8
+    gate_pct: float = 5.0
+    """Search radius around each prediction, percent of the image diagonal."""
+
+    def gate_px(self, width: int, height: int) -> float:
+        return self.gate_pct / 100.0 * float(width * width + height * height) ** 0.5
+
+
+@dataclass
+class ReconstructionSettings:
+    min_cameras: int = 2
+    max_residual_px: float = 2.0
+    """A marker whose RMS reprojection error exceeds this is dropped for that frame."""
+
+
+@dataclass
+class PluginSettings:
+    """Which implementation of each stage to use: a built-in name, an entry
+    point name of the ``openmocap.<kind>s`` group, or ``module:Class``."""
+
+    detector: str = "threshold"
+    tracker: str = "alpha-beta"
+    reconstructor: str = "svd"
+    writer: str = "trc"
+
+
+@dataclass
+class Settings:
+    detection: DetectionSettings = field(default_factory=DetectionSettings)
+    tracking: TrackingSettings = field(default_factory=TrackingSettings)
+    reconstruction: ReconstructionSettings = field(default_factory=ReconstructionSettings)
+    plugins: PluginSettings = field(default_factory=PluginSettings)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_bytes(tomli_w.dumps(self.to_dict()).encode())
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "settings") -> Settings:
+        settings = cls()
+        settings.update(data, where)
+        return settings
+
+    @classmethod
+    def load(cls, path: str | Path) -> Settings:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(path, "settings file not found") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+            raise InputError(path, f"malformed TOML: {err}") from None
+        return cls.from_dict(data, str(path))
+
+    def update(self, data: dict[str, Any], where: str = "settings") -> None:
+        """Overwrite fields from a nested dict, checking names and types."""
+        for section_name, values in data.items():
+            section = getattr(self, section_name, None)
+            if not dataclasses.is_dataclass(section) or not isinstance(values, dict):
+                known = ", ".join(f.name for f in dataclasses.fields(self))
+                raise InputError(where, f"unknown section [{section_name}] (known: {known})")
+            types = {f.name: f.type for f in dataclasses.fields(section)}
+            for key, value in values.items():
+                if key not in types:
+                    raise InputError(
+                        where, f"unknown setting {section_name}.{key} (known: {', '.join(types)})"
+                    )
+                current = getattr(section, key)
+                if isinstance(current, bool) or not isinstance(current, int | float | str):
+                    ok = isinstance(value, type(current))
+                elif isinstance(current, float):
+                    ok = isinstance(value, int | float) and not isinstance(value, bool)
+                    value = float(value) if ok else value
+                else:
+                    ok = isinstance(value, type(current)) and not isinstance(value, bool)
+                if not ok:
+                    raise InputError(
+                        where,
+                        f"{section_name}.{key} must be {type(current).__name__}, got {value!r}",
+                    )
+                setattr(section, key, value)
+        self.validate(where)
+
+    def validate(self, where: str = "settings") -> None:
+        d, t, r = self.detection, self.tracking, self.reconstruction
+        checks = [
+            (0 <= d.threshold <= 255, f"detection.threshold must be 0-255, got {d.threshold}"),
+            (0 <= d.min_area_pct < d.max_area_pct <= 100,
+             "detection area limits must satisfy 0 <= min_area_pct < max_area_pct <= 100, "
+             f"got {d.min_area_pct} and {d.max_area_pct}"),
+            (d.centroid in ("weighted", "binary"),
+             f"detection.centroid must be 'weighted' or 'binary', got {d.centroid!r}"),
+            (0 < t.alpha <= 2 and 0 <= t.beta <= 2,
+             f"tracking.alpha and beta must lie in (0, 2], got {t.alpha} and {t.beta}"),
+            (t.gate_pct > 0, f"tracking.gate_pct must be positive, got {t.gate_pct}"),
+            (r.min_cameras >= 2, f"reconstruction.min_cameras must be >= 2, got {r.min_cameras}"),
+            (r.max_residual_px > 0,
+             f"reconstruction.max_residual_px must be positive, got {r.max_residual_px}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise InputError(where, message)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Thesis table 5.2 and section 5.3.2: threshold 230, areas 0.005-0.4 %, alpha 1.0, beta 0.8.
+    "thesis": {
+        "detection": {"threshold": 230, "min_area_pct": 0.005, "max_area_pct": 0.4,
+                      "centroid": "binary"},
+        "tracking": {"alpha": 1.0, "beta": 0.8},
+    },
+}
+
+
+def preset(name: str) -> Settings:
+    """Settings of a named preset (``"default"`` or one of :data:`PRESETS`)."""
+    if name == "default":
+        return Settings()
+    if name not in PRESETS:
+        raise InputError("--preset", f"unknown preset {name!r} (known: default, {', '.join(PRESETS)})")
+    return Settings.from_dict(PRESETS[name], f"preset {name}")

@@ -1,0 +1,118 @@
+"""A take folder (SPEC section 1): which cameras, which files, what rate."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+
+from openmocap.errors import InputError
+
+DEFAULT_RATE = 100.0
+VIDEO_SUFFIXES = (".avi", ".mkv", ".mp4", ".mov")
+FRAME_GLOB = "frame_*.png"
+
+
+@dataclass
+class Take:
+    """A take on disk.
+
+    ``sources[name]`` is the camera's PNG folder or video file; ``n_frames`` is
+    the shortest camera's length (the take ends there).
+    """
+
+    path: Path
+    rate: float
+    cameras: list[str]
+    sources: dict[str, Path]
+    n_frames: int
+
+    @property
+    def calibration_path(self) -> Path:
+        return self.path / "calibration.toml"
+
+    @property
+    def labels_path(self) -> Path:
+        return self.path / "labels.toml"
+
+    def frame_files(self, camera: str) -> list[Path]:
+        """The PNG files of a camera stored as a folder, in frame order."""
+        return sorted(self.sources[camera].glob(FRAME_GLOB))
+
+
+def open_take(path: str | Path, rate: float | None = None) -> Take:
+    """Read a take's layout; raises :class:`InputError` when it is missing or empty."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "take folder not found")
+    if not path.is_dir():
+        raise InputError(path, "a take is a folder (SPEC section 1), this is a file")
+    take_rate, names = DEFAULT_RATE, None
+    manifest = path / "take.toml"
+    if manifest.exists():
+        try:
+            data = tomllib.loads(manifest.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+            raise InputError(manifest, f"malformed TOML: {err}") from None
+        take_rate = data.get("rate", DEFAULT_RATE)
+        names = data.get("cameras")
+        if not isinstance(take_rate, int | float) or isinstance(take_rate, bool) or take_rate <= 0:
+            raise InputError(manifest, f"rate must be a positive number, got {take_rate!r}")
+        if names is not None and (
+            not isinstance(names, list) or not all(isinstance(n, str) for n in names)
+        ):
+            raise InputError(manifest, "cameras must be a list of names")
+    if rate is not None:
+        if rate <= 0:
+            raise InputError("--rate", f"must be positive, got {rate}")
+        take_rate = rate
+    found = _discover(path)
+    if names is None:
+        names = sorted(found, key=_natural_key)
+    if not names:
+        raise InputError(path, "take has no cameras (no camN/ folders or camN.* videos)")
+    sources = {}
+    for name in names:
+        if name not in found:
+            raise InputError(path, f"camera {name!r} listed in take.toml has no folder or video")
+        sources[name] = found[name]
+    take = Take(path, float(take_rate), list(names), sources, 0)
+    take.n_frames = min(_count_frames(take, name) for name in names)
+    if take.n_frames == 0:
+        empty = [n for n in names if _count_frames(take, n) == 0]
+        raise InputError(path, f"take has no frames (camera {empty[0]!r} is empty)")
+    return take
+
+
+def _discover(path: Path) -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for entry in path.iterdir():
+        if entry.name.startswith("."):
+            continue
+        if entry.is_dir() and any(entry.glob(FRAME_GLOB)):
+            found[entry.name] = entry
+        elif entry.is_dir() and re.fullmatch(r"cam\w*", entry.name):
+            found[entry.name] = entry  # an empty camera folder still names a camera
+        elif entry.is_file() and entry.suffix.lower() in VIDEO_SUFFIXES:
+            found.setdefault(entry.stem, entry)
+    return found
+
+
+def _count_frames(take: Take, name: str) -> int:
+    source = take.sources[name]
+    if source.is_dir():
+        return len(take.frame_files(name))
+    capture = cv2.VideoCapture(str(source))
+    try:
+        if not capture.isOpened():
+            raise InputError(source, "OpenCV cannot open this video")
+        return max(int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
+    finally:
+        capture.release()
+
+
+def _natural_key(name: str) -> list[object]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]

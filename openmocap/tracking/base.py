@@ -1,0 +1,44 @@
+"""What a POI detector and a 2D tracker provide."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from openmocap.settings import DetectionSettings, TrackingSettings
+from openmocap.types import POIs, Tracked2D
+
+
+class Detector(ABC):
+    """Finds the points of interest (marker images) in one grayscale frame.
+
+    Construct with the detection settings; a researcher's subclass may ignore
+    them. ``detect`` must not keep state between frames.
+    """
+
+    def __init__(self, settings: DetectionSettings | None = None) -> None:
+        self.settings = settings or DetectionSettings()
+
+    @abstractmethod
+    def detect(self, image: np.ndarray) -> POIs:
+        """``(height, width)`` uint8 image -> the POIs found in it (sub-pixel, pixels)."""
+
+
+class Tracker2D(ABC):
+    """Keeps labelled POIs' identities from frame to frame in one camera."""
+
+    def __init__(
+        self, settings: TrackingSettings | None = None, image_size: tuple[int, int] = (640, 480)
+    ) -> None:
+        self.settings = settings or TrackingSettings()
+        self.image_size = image_size
+
+    @abstractmethod
+    def start(self, labels: list[str], xy: np.ndarray, dt: float) -> None:
+        """Begin tracking ``labels`` at positions ``xy`` ``(m, 2)`` pixels; NaN rows
+        are labels this camera does not see yet. ``dt`` is the frame period in seconds."""
+
+    @abstractmethod
+    def update(self, pois: POIs) -> Tracked2D:
+        """Match this frame's detections to the labels; return every label's state."""
