@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -12,10 +13,15 @@ from openmocap.errors import InputError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
+COMMAND_MODULES: tuple[str, ...] = ()
+"""Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
+``func`` (taking the parsed arguments, returning an exit status) as a default."""
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _quiet_opencv()
     if args.command is None:
         return _gui(args)
     try:
@@ -30,6 +36,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("openmocap: interrupted", file=sys.stderr)
         return 130
+
+
+def _quiet_opencv() -> None:
+    """OpenCV logs decoder complaints to stderr; our own one-line errors say it better."""
+    import cv2
+
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--keep", type=Path, default=None, help="keep the take in this folder")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_demo)
+
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).add_parser(sub)
     return parser
 
 
@@ -94,7 +110,8 @@ def _settings_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--max-residual", type=float, help="drop markers above this, pixels")
     group.add_argument("--detector", help="detector: built-in, entry point or module:Class")
     group.add_argument("--tracker", help="2D tracker: built-in, entry point or module:Class")
-    group.add_argument("--reconstructor", help="reconstructor: built-in, entry point or module:Class")
+    group.add_argument("--reconstructor",
+                       help="reconstructor: built-in, entry point or module:Class")
 
 
 def settings_from_args(args: argparse.Namespace):  # -> Settings
@@ -149,6 +166,7 @@ def _render(args: argparse.Namespace) -> int:
         clutter=not args.no_clutter,
         occlusion=not args.no_occlusion,
         progress=progress,
+        overwrite=args.force,
     )
     if progress is not None:
         progress.close()
@@ -157,78 +175,47 @@ def _render(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def default_output(take_path: Path, suffix: str) -> Path:
-    """``TAKE.trc`` beside the take folder."""
-    take_path = Path(take_path).resolve()
-    return take_path.with_name(take_path.name + suffix)
-
-
 def _process(args: argparse.Namespace) -> int:
-    from openmocap.calibration.io import load_calibration
-    from openmocap.cameras.playback import PlaybackCamera
-    from openmocap.core import Core
-    from openmocap.labels.labels_file import label_names, read_labels
-    from openmocap.plugins import load_class
-    from openmocap.take import open_take
+    from openmocap.processing import process_take
 
-    settings = settings_from_args(args)
-    take = open_take(args.take, args.rate)
-    if args.frames is not None and args.frames < 1:
-        raise InputError("--frames", f"must be at least 1, got {args.frames}")
-    calibration_path = args.calibration or take.calibration_path
-    if not calibration_path.exists():
-        raise InputError(calibration_path, "calibration file not found (give --calibration)")
-    calibration = load_calibration(calibration_path)
-    labels_path = args.labels or take.labels_path
-    if not labels_path.exists():
-        raise InputError(
-            labels_path,
-            "no labels: reconstructing unlabelled markers needs cross-camera correspondence, "
-            "which this version lacks (give --labels)",
-        )
-    labels = read_labels(labels_path)
-    _check_label_names(args, label_names(labels))
-    writer_class = load_class("writer", args.format, "--format")
-    output = args.output or default_output(take.path, writer_class.suffix)
-    if not output.parent.is_dir():
-        raise InputError(output, "output folder does not exist")
-    cameras = [PlaybackCamera(take, name, args.frames) for name in take.cameras]
-    core = Core(cameras, calibration, labels, settings, str(calibration_path), str(labels_path))
-    writer = writer_class(output, core.names, take.rate, calibration.units)
-    progress = None if args.quiet else _progress("process", "frame", total=len(cameras[0]))
-    on_frame = None if progress is None else (lambda i, m, r: progress.update(1))
+    progress = None if args.quiet else _progress("process", "frame")
     try:
-        summary = core.run([writer], on_frame)
+        result = process_take(
+            args.take,
+            args.output,
+            calibration=args.calibration,
+            labels=args.labels,
+            settings=settings_from_args(args),
+            fmt=args.format,
+            n_frames=args.frames,
+            rate=args.rate,
+            allowed_names=_allowed_names(args),
+            on_frame=progress,
+        )
     finally:
         if progress is not None:
             progress.close()
     if not args.quiet:
-        decode = sum(c.decode_seconds for c in cameras)
+        summary = result.summary
         print(
-            f"wrote {output}: {summary.frames} frames, {len(summary.names)} markers, "
-            f"{summary.frames * len(cameras) / summary.seconds:.0f} camera-frames/s "
-            f"({decode:.1f} s of it decoding)",
+            f"wrote {result.output}: {summary.frames} frames, {len(summary.names)} markers, "
+            f"{result.camera_frames_per_second:.0f} camera-frames/s "
+            f"({result.decode_seconds:.1f} s of it decoding)",
             file=sys.stderr,
         )
     return EXIT_OK
 
 
-def _check_label_names(args: argparse.Namespace, names: list[str]) -> None:
-    allowed: list[str] | None = None
-    source = None
+def _allowed_names(args: argparse.Namespace) -> tuple[list[str], str] | None:
     if args.skeleton is not None:
         from openmocap.labels.bvh import read_bvh
 
-        allowed, source = read_bvh(args.skeleton).skeleton.names, args.skeleton
-    elif args.names is not None:
+        return read_bvh(args.skeleton).skeleton.names, str(args.skeleton)
+    if args.names is not None:
         from openmocap.labels.names import read_names
 
-        allowed, source = read_names(args.names), args.names
-    if allowed is None:
-        return
-    unknown = [n for n in names if n not in allowed]
-    if unknown:
-        raise InputError(args.labels or "labels", f"label {unknown[0]!r} is not a name in {source}")
+        return read_names(args.names), str(args.names)
+    return None
 
 
 def _demo(args: argparse.Namespace) -> int:

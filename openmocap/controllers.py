@@ -1,10 +1,16 @@
 """The threads of a capture, as in the original (thesis section 4.8).
 
-- One :class:`VideoController` per camera: grab -> detect -> track, and hand
-  the result to a bounded queue.
+- One :class:`VideoController` per camera: grab -> detect (-> track), and
+  hand the result to a bounded queue.
 - One :class:`CaptureController`: takes the same frame index from every
-  camera's queue, reconstructs, writes, and publishes the latest frame for a
-  preview.
+  camera's queue, (tracks,) reconstructs, writes, and publishes the latest
+  frame for a preview.
+
+Where the 2D trackers run depends on ``tracking.feedback``. Off, each runs
+in its camera's thread, alone, as the original's did. On (the default), the
+capture controller runs them, so that each frame's 3D result can put back a
+label that one camera lost or swapped (:func:`~openmocap.tracking.labelled.
+Feedback3D`) before the next frame is tracked.
 
 Queues block when full, so offline processing never drops a frame; a
 preview reads :attr:`CaptureController.latest` at its own pace and so skips
@@ -22,25 +28,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from openmocap.cameras.base import Camera
-from openmocap.labels.labels_file import bind_labels
 from openmocap.output.base import MarkerWriter
 from openmocap.reconstruction.base import Reconstructor
-from openmocap.tracking.base import Detector, Tracker2D
-from openmocap.types import POIs, Markers3D, Tracked2D
+from openmocap.reconstruction.triangulation import CameraArrays
+from openmocap.tracking.base import Detector
+from openmocap.tracking.labelled import Feedback3D, LabelTracking
+from openmocap.types import CameraView, Frame, Markers3D, Tracked2D
 
 QUEUE_FRAMES = 32
+MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 _END = None
 
-
-@dataclass
-class CameraResult:
-    """One camera's processed frame."""
-
-    camera: str
-    index: int
-    timestamp: float
-    pois: POIs
-    tracked: Tracked2D
+FrameCallback = Callable[[int, Markers3D, list[CameraView]], None]
 
 
 @dataclass
@@ -78,26 +77,24 @@ def _put(q: queue.Queue, item: object, abort: threading.Event) -> bool:
 
 
 class VideoController(threading.Thread):
-    """Grab, detect and track for one camera until its source ends or ``stop`` is set."""
+    """Grab and detect (and track, given ``tracking``) for one camera until its
+    source ends or ``stop`` is set. ``on_grab(frame)`` sees every frame grabbed
+    (a recorder); it must not block."""
 
     def __init__(
         self,
         camera: Camera,
         detector: Detector,
-        tracker: Tracker2D,
-        names: list[str],
-        clicks: dict[str, tuple[float, float]],
-        bind_distance: float,
         signals: Signals,
+        tracking: LabelTracking | None = None,
+        on_grab: Callable[[Frame], None] | None = None,
     ) -> None:
         super().__init__(name=f"video-{camera.name}", daemon=True)
         self.camera = camera
         self.detector = detector
-        self.tracker = tracker
-        self.names = names
-        self.clicks = clicks
-        self.bind_distance = bind_distance
         self.signals = signals
+        self.tracking = tracking
+        self.on_grab = on_grab
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
         self.times = StageTimes()
         self.frames = 0
@@ -115,43 +112,33 @@ class VideoController(threading.Thread):
 
     def _loop(self) -> None:
         clock = time.perf_counter
-        dt = 1.0 / self.camera.rate
         while not self.signals.stop.is_set() and not self.signals.abort.is_set():
             t0 = clock()
             frame = self.camera.grab()
             t1 = clock()
             if frame is None:
                 return
+            if self.on_grab is not None:
+                self.on_grab(frame)
             pois = self.detector.detect(frame.image)
             t2 = clock()
-            if self.frames == 0:
-                tracked = self._start(pois, dt)
-            else:
-                tracked = self.tracker.update(pois)
+            tracked = None if self.tracking is None else self.tracking.step(pois)
             t3 = clock()
             self.times.grab += t1 - t0
             self.times.detect += t2 - t1
             self.times.track += t3 - t2
             self.frames += 1
-            result = CameraResult(frame.camera, frame.index, frame.timestamp, pois, tracked)
-            if not _put(self.queue, result, self.signals.abort):
+            view = CameraView(frame.camera, frame.index, frame.timestamp, pois, tracked)
+            if not _put(self.queue, view, self.signals.abort):
                 return
-
-    def _start(self, pois: POIs, dt: float) -> Tracked2D:
-        bound = bind_labels(self.clicks, pois.xy, self.bind_distance)
-        xy = np.full((len(self.names), 2), np.nan)
-        measured = np.zeros(len(self.names), dtype=bool)
-        for i, name in enumerate(self.names):
-            if name in bound:
-                xy[i] = pois.xy[bound[name]]
-                measured[i] = True
-                pois.labels[bound[name]] = name
-        self.tracker.start(self.names, xy, dt)
-        return Tracked2D(list(self.names), xy, measured)
 
 
 class CaptureController(threading.Thread):
-    """Gather every camera's frame i, reconstruct it and hand it to the writers."""
+    """Gather every camera's frame i, reconstruct it and hand it to the writers.
+
+    ``tracking`` (one per camera, in calibration order) makes this thread run
+    the 2D trackers, with 3D feedback ``feedback_px`` wide.
+    """
 
     def __init__(
         self,
@@ -159,7 +146,9 @@ class CaptureController(threading.Thread):
         reconstructor: Reconstructor,
         writers: list[MarkerWriter],
         signals: Signals,
-        on_frame: Callable[[int, Markers3D, list[CameraResult]], None] | None = None,
+        on_frame: FrameCallback | None = None,
+        tracking: list[LabelTracking] | None = None,
+        feedback_px: float = 4.0,
     ) -> None:
         super().__init__(name="capture", daemon=True)
         self.videos = videos
@@ -167,9 +156,17 @@ class CaptureController(threading.Thread):
         self.writers = writers
         self.signals = signals
         self.on_frame = on_frame
+        self.tracking = tracking
+        self.feedback = None
+        if tracking is not None:
+            rig = reconstructor.calibration
+            self.feedback = Feedback3D(
+                CameraArrays.of(rig), tracking, feedback_px,
+                tracking[0].dt, MM_PER_UNIT[rig.units],
+            )
         self.times = StageTimes()
         self.frames = 0
-        self.latest: tuple[Markers3D, list[CameraResult]] | None = None
+        self.latest: tuple[Markers3D, list[CameraView]] | None = None
         self.error: BaseException | None = None
 
     def run(self) -> None:
@@ -179,7 +176,7 @@ class CaptureController(threading.Thread):
             self.error = err
             self.signals.abort.set()
 
-    def _get(self, video: VideoController) -> CameraResult | None:
+    def _get(self, video: VideoController) -> CameraView | None:
         while not self.signals.abort.is_set():
             try:
                 return video.queue.get(timeout=0.1)
@@ -190,29 +187,56 @@ class CaptureController(threading.Thread):
     def _loop(self) -> None:
         clock = time.perf_counter
         while True:
-            results = [self._get(v) for v in self.videos]
-            if any(r is None for r in results):
+            got = [self._get(v) for v in self.videos]
+            if any(view is None for view in got):
                 # One source ended (the take ends at the shortest camera): let the
                 # others stop and unblock them.
                 self.signals.stop.set()
                 for video in self.videos:
                     _drain(video.queue)
                 return
-            indices = {r.index for r in results}  # type: ignore[union-attr]
-            if len(indices) != 1:
-                raise RuntimeError(f"cameras out of step: frame indices {sorted(indices)}")
+            views: list[CameraView] = got  # type: ignore[assignment]
+            if len({view.index for view in views}) != 1:
+                raise RuntimeError(f"cameras out of step: frames {[v.index for v in views]}")
             t0 = clock()
-            markers = self.reconstructor.reconstruct([r.tracked for r in results])  # type: ignore[union-attr]
+            if self.tracking is not None:
+                for view, tracking in zip(views, self.tracking, strict=True):
+                    view.tracked = tracking.step(view.pois)
+            if self.feedback is not None:
+                self.feedback.before(views)
             t1 = clock()
+            markers = self.reconstructor.reconstruct(views)
+            if self.feedback is not None:
+                self._again(views, markers, self.feedback.after(views, markers))
+                self.feedback.remember(markers)
+            t2 = clock()
             for writer in self.writers:
                 writer.write(markers)
-            t2 = clock()
-            self.times.reconstruct += t1 - t0
-            self.times.write += t2 - t1
+            t3 = clock()
+            self.times.track += t1 - t0
+            self.times.reconstruct += t2 - t1
+            self.times.write += t3 - t2
             self.frames += 1
-            self.latest = (markers, results)  # type: ignore[assignment]
+            self.latest = (markers, views)
             if self.on_frame is not None:
-                self.on_frame(self.frames - 1, markers, results)  # type: ignore[arg-type]
+                self.on_frame(self.frames - 1, markers, views)
+
+    def _again(self, views: list[CameraView], markers: Markers3D, gained: np.ndarray) -> None:
+        """Triangulate again the markers that feedback gave more cameras."""
+        if not gained.any():
+            return
+        rows = np.flatnonzero(gained)
+        names = [markers.names[i] for i in rows]
+        subset = [
+            CameraView(v.camera, v.index, v.timestamp, v.pois,
+                       Tracked2D(names, v.tracked.xy[rows], v.tracked.measured[rows]))  # type: ignore[union-attr]
+            for v in views
+        ]
+        again = self.reconstructor.reconstruct(subset)
+        ok = np.isfinite(again.xyz).all(axis=1)  # else keep what the others agreed on
+        markers.xyz[rows[ok]] = again.xyz[ok]
+        markers.residual[rows[ok]] = again.residual[ok]
+        markers.cameras[rows[ok]] = again.cameras[ok]
 
 
 def _drain(q: queue.Queue) -> None:

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from openmocap.calibration.camera import Calibration
 from openmocap.cameras.base import Camera
 from openmocap.controllers import (
-    CameraResult,
     CaptureController,
+    FrameCallback,
     Signals,
     StageTimes,
     VideoController,
@@ -24,9 +24,9 @@ from openmocap.labels.labels_file import Labels, label_names
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
-from openmocap.types import Markers3D
-
-FrameCallback = Callable[[int, Markers3D, list[CameraResult]], None]
+from openmocap.tracking.base import Tracker2D
+from openmocap.tracking.labelled import LabelTracking
+from openmocap.types import CameraView, Frame, Markers3D
 
 
 @dataclass
@@ -77,6 +77,18 @@ class Core:
         self.videos: list[VideoController] = []
 
     @property
+    def feedback(self) -> bool:
+        """Whether the 3D result corrects the 2D trackers (the tracker must support it)."""
+        return self.settings.tracking.feedback and (
+            self.tracker_class.correct is not Tracker2D.correct
+        )
+
+    @property
+    def latest(self) -> tuple[Markers3D, list[CameraView]] | None:
+        """The newest frame's markers and views, for a preview (frames may be skipped)."""
+        return None if self.capture is None else self.capture.latest
+
+    @property
     def rate(self) -> float:
         return self.cameras[0].rate
 
@@ -84,33 +96,45 @@ class Core:
         """Ask a running :meth:`run` to end after the frames already grabbed."""
         self.signals.stop.set()
 
-    def run(self, writers: list[MarkerWriter], on_frame: FrameCallback | None = None) -> RunSummary:
+    def run(
+        self,
+        writers: list[MarkerWriter],
+        on_frame: FrameCallback | None = None,
+        keep_partial: bool = False,
+        on_grab: Callable[[Frame], None] | None = None,
+    ) -> RunSummary:
         """Process every frame of every camera (until a source ends or :meth:`stop`).
 
-        On success the writers are closed; on any error they are aborted and
-        the error is raised here, in the calling thread.
+        On success the writers are closed; on any error they are aborted
+        (keeping what they wrote when ``keep_partial``, as a live capture
+        should) and the error is raised here, in the calling thread.
+        ``on_frame(i, markers, views)`` runs in the capture thread after each
+        frame; ``on_grab(frame)`` in each camera's thread after each grab (a
+        recorder hands the frame on; neither may block).
         """
         self.signals = Signals()
         settings = self.settings
-        self.videos = []
+        tracking = []
         for camera in self.cameras:
             width, height = camera.size
-            detector = self.detector_class(settings.detection)
-            tracker = self.tracker_class(settings.tracking, (width, height))
-            self.videos.append(
-                VideoController(
-                    camera,
-                    detector,
-                    tracker,
-                    self.names,
-                    self.labels.get(camera.name, {}),
-                    settings.tracking.gate_px(width, height),
-                    self.signals,
-                )
-            )
+            tracking.append(LabelTracking(
+                self.tracker_class(settings.tracking, (width, height)),
+                self.names,
+                self.labels.get(camera.name, {}),
+                settings.tracking.gate_px(width, height),
+                1.0 / camera.rate,
+                settings.tracking.merge_ratio if self.feedback else None,
+            ))
+        feedback = self.feedback
+        self.videos = [
+            VideoController(camera, self.detector_class(settings.detection), self.signals,
+                            None if feedback else tracks, on_grab)
+            for camera, tracks in zip(self.cameras, tracking, strict=True)
+        ]
         reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
         self.capture = CaptureController(
-            self.videos, reconstructor, writers, self.signals, on_frame
+            self.videos, reconstructor, writers, self.signals, on_frame,
+            tracking if feedback else None, settings.tracking.feedback_px,
         )
         start = time.perf_counter()
         threads = [*self.videos, self.capture]
@@ -125,12 +149,12 @@ class Core:
             for thread in threads:
                 thread.join()
             for writer in writers:
-                writer.abort()
+                writer.abort(keep_partial)
             raise
         errors = [t.error for t in threads if t.error is not None]
         if errors:
             for writer in writers:
-                writer.abort()
+                writer.abort(keep_partial)
             raise errors[0]
         for writer in writers:
             writer.close()

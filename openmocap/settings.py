@@ -44,8 +44,19 @@ class TrackingSettings:
 
     alpha: float = 1.0
     beta: float = 0.8
-    gate_pct: float = 5.0
-    """Search radius around each prediction, percent of the image diagonal."""
+    gate_pct: float = 1.5
+    """Search radius around each prediction, percent of the image diagonal. The
+    original used 5 % (the "thesis" preset); with 3D feedback re-finding lost
+    labels the gate need only cover a frame's motion, and a wide one lets a
+    label whose marker is hidden jump to a neighbour."""
+    feedback: bool = True
+    """Let each frame's 3D result put back labels a camera lost or swapped. Off,
+    each camera's tracker runs alone in its camera's thread, as the original's did."""
+    feedback_px: float = 2.0
+    """How near a marker's projection a POI must be for feedback to give it the label."""
+    merge_ratio: float = 1.8
+    """With feedback, a label's POI this many times its usual area is two markers
+    merged into one blob: followed, but not used for reconstruction."""
 
     def gate_px(self, width: int, height: int) -> float:
         return self.gate_pct / 100.0 * float(width * width + height * height) ** 0.5
@@ -140,6 +151,8 @@ class Settings:
             (0 < t.alpha <= 2 and 0 <= t.beta <= 2,
              f"tracking.alpha and beta must lie in (0, 2], got {t.alpha} and {t.beta}"),
             (t.gate_pct > 0, f"tracking.gate_pct must be positive, got {t.gate_pct}"),
+            (t.feedback_px > 0, f"tracking.feedback_px must be positive, got {t.feedback_px}"),
+            (t.merge_ratio > 1, f"tracking.merge_ratio must exceed 1, got {t.merge_ratio}"),
             (r.min_cameras >= 2, f"reconstruction.min_cameras must be >= 2, got {r.min_cameras}"),
             (r.max_residual_px > 0,
              f"reconstruction.max_residual_px must be positive, got {r.max_residual_px}"),
@@ -150,11 +163,12 @@ class Settings:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # Thesis table 5.2 and section 5.3.2: threshold 230, areas 0.005-0.4 %, alpha 1.0, beta 0.8.
+    # Thesis table 5.2 and section 5.3.2: threshold 230, areas 0.005-0.4 %, alpha 1.0, beta 0.8;
+    # the gate of its figure 4.8, and each camera tracked alone.
     "thesis": {
         "detection": {"threshold": 230, "min_area_pct": 0.005, "max_area_pct": 0.4,
                       "centroid": "binary"},
-        "tracking": {"alpha": 1.0, "beta": 0.8},
+        "tracking": {"alpha": 1.0, "beta": 0.8, "gate_pct": 5.0, "feedback": False},
     },
 }
 
@@ -164,5 +178,6 @@ def preset(name: str) -> Settings:
     if name == "default":
         return Settings()
     if name not in PRESETS:
-        raise InputError("--preset", f"unknown preset {name!r} (known: default, {', '.join(PRESETS)})")
+        known = ", ".join(["default", *PRESETS])
+        raise InputError("--preset", f"unknown preset {name!r} (known: {known})")
     return Settings.from_dict(PRESETS[name], f"preset {name}")

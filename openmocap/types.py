@@ -92,6 +92,22 @@ class Tracked2D:
 
 
 @dataclass
+class CameraView:
+    """What one camera contributes to a frame's reconstruction.
+
+    ``pois`` are all of the frame's detections; ``tracked`` is the 2D
+    tracker's labelled state, or ``None`` when the camera runs unlabelled
+    (the reconstructor then works from the POIs alone).
+    """
+
+    camera: str
+    index: int
+    timestamp: float
+    pois: POIs
+    tracked: Tracked2D | None = None
+
+
+@dataclass
 class Markers3D:
     """Reconstructed markers of one frame.
 

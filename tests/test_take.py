@@ -51,7 +51,8 @@ def test_playback_reads_pngs_and_video(tmp_path: Path) -> None:
     (lambda p: (p.mkdir(), (p / "take.toml").write_text("rate = \n")), "malformed TOML"),
     (lambda p: (p.mkdir(), (p / "take.toml").write_text('cameras = ["cam0"]\n')),
      "camera 'cam0' listed in take.toml has no folder or video"),
-    (lambda p: (p.mkdir(), (p / "take.toml").write_text("rate = -5\n")), "rate must be a positive number"),
+    (lambda p: (p.mkdir(), (p / "take.toml").write_text("rate = -5\n")),
+     "rate must be a positive number"),
 ])
 def test_bad_takes(tmp_path: Path, setup, message: str) -> None:
     take = tmp_path / "take"

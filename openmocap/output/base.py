@@ -11,10 +11,10 @@ from openmocap.types import Markers3D
 class MarkerWriter(ABC):
     """Writes reconstructed markers frame by frame.
 
-    The contract: :meth:`write` makes the frame durable before it returns
-    (an interrupted capture keeps every frame written so far), and the file
-    appears under ``path`` only on :meth:`close`, complete. :meth:`abort`
-    removes everything but the frames already made durable.
+    The contract: :meth:`write` hands the frame to the operating system
+    before it returns (a crash of the program keeps every frame written so
+    far, in a partial file beside ``path``), and the file appears under
+    ``path`` only on :meth:`close`, complete.
     """
 
     suffix = ""
@@ -34,8 +34,13 @@ class MarkerWriter(ABC):
         """Finish the file and move it to its final name."""
 
     @abstractmethod
-    def abort(self) -> None:
-        """Stop without producing the final file."""
+    def abort(self, keep_partial: bool = False) -> None:
+        """Stop without producing the final file.
+
+        ``keep_partial`` keeps the frames already written, beside the final
+        name, for recovery: a live capture wants that; offline processing,
+        which can simply run again, does not.
+        """
 
     def __enter__(self) -> MarkerWriter:
         return self
@@ -44,4 +49,4 @@ class MarkerWriter(ABC):
         if exc_type is None:
             self.close()
         else:
-            self.abort()
+            self.abort(keep_partial=True)

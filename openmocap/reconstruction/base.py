@@ -6,7 +6,7 @@ from abc import ABC, abstractmethod
 
 from openmocap.calibration.camera import Calibration
 from openmocap.settings import ReconstructionSettings
-from openmocap.types import Markers3D, Tracked2D
+from openmocap.types import CameraView, Markers3D
 
 
 class Reconstructor(ABC):
@@ -19,6 +19,10 @@ class Reconstructor(ABC):
         self.settings = settings or ReconstructionSettings()
 
     @abstractmethod
-    def reconstruct(self, views: list[Tracked2D]) -> Markers3D:
-        """``views[i]`` is camera ``i`` of the calibration; every view tracks the same
-        labels in the same order. Returns one marker per label (NaN where dropped)."""
+    def reconstruct(self, views: list[CameraView]) -> Markers3D:
+        """``views[i]`` is camera ``i`` of the calibration, all of one frame.
+
+        A labelled reconstructor reads ``view.tracked`` (every view tracks the
+        same labels in the same order) and returns one marker per label, NaN
+        where dropped; an unlabelled one works from ``view.pois``.
+        """

@@ -42,3 +42,13 @@ class Tracker2D(ABC):
     @abstractmethod
     def update(self, pois: POIs) -> Tracked2D:
         """Match this frame's detections to the labels; return every label's state."""
+
+    def correct(self, index: np.ndarray, xy: np.ndarray, measured: bool) -> None:
+        """Move labels ``index`` to ``xy`` ``(k, 2)`` px, as the 3D result says they are.
+
+        ``measured``: ``xy`` is a detection of this frame (restart the label's
+        filter there), else a projection to coast from. Called after
+        :meth:`update` when ``tracking.feedback`` is on; a tracker that
+        cannot be corrected raises, and the core then runs without feedback.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not take 3D feedback")

@@ -1,0 +1,114 @@
+"""`process` throughput and memory: 4 cameras, the packaged walk (~40 markers).
+
+Prints, from one run on one rendered take:
+- camera-frames per second of the whole `process` path reading PNGs, and the
+  share of it spent decoding;
+- camera-frames per second with decoding counted apart: the same frames,
+  decoded beforehand, fed through the same Core (goal >= 4,000);
+- per-stage seconds per camera-frame;
+- peak resident memory of `openmocap process` on a short and a 4x longer
+  take (it must not grow with the take's length).
+
+Run: python benchmarks/bench_process.py [--frames 800]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from openmocap.output.trc import TRCWriter
+from openmocap.synthetic.take import render_take
+
+from openmocap.calibration.io import load_calibration
+from openmocap.cameras.base import Camera
+from openmocap.cameras.playback import PlaybackCamera
+from openmocap.core import Core
+from openmocap.labels.labels_file import read_labels
+from openmocap.take import open_take
+from openmocap.types import Frame
+
+
+class DecodedCamera(Camera):
+    """A take's camera with every frame decoded in memory beforehand."""
+
+    def __init__(self, source: PlaybackCamera) -> None:
+        self.name, self.size, self.rate = source.name, source.size, source.rate
+        with source:
+            self.frames = [f for f in iter(source.grab, None)]
+        self._next = 0
+
+    def open(self) -> None:
+        self._next = 0
+
+    def grab(self) -> Frame | None:
+        if self._next >= len(self.frames):
+            return None
+        self._next += 1
+        return self.frames[self._next - 1]
+
+
+def run_core(take_path: Path, cameras: list[Camera], out: Path):
+    take = open_take(take_path)
+    calibration = load_calibration(take.calibration_path)
+    core = Core(cameras, calibration, read_labels(take.labels_path))
+    writer = TRCWriter(out, core.names, take.rate, calibration.units)
+    start = time.perf_counter()
+    summary = core.run([writer])
+    return summary, time.perf_counter() - start, len(core.names)
+
+
+def peak_rss_mb(take: Path, frames: int, out: Path) -> float:
+    code = (
+        "import resource, sys; from openmocap.cli import main; "
+        f"main(['process', {str(take)!r}, '--frames', '{frames}', '-o', {str(out)!r}, '--quiet']);"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return int(done.stdout.split()[-1]) / 1024.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=800)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        take_path = render_take(Path(tmp) / "walk", n_cameras=4, n_frames=args.frames)
+        take = open_take(take_path)
+        out = Path(tmp) / "out.trc"
+
+        playback = [PlaybackCamera(take, n) for n in take.cameras]
+        summary, wall, n_markers = run_core(take_path, playback, out)
+        camera_frames = summary.frames * len(playback)
+        decode = sum(c.decode_seconds for c in playback)
+        print(f"take: {len(playback)} cameras x {summary.frames} frames, {n_markers} markers")
+        print(f"process from PNG: {camera_frames / wall:8.0f} camera-frames/s "
+              f"(decoding {decode / camera_frames * 1e6:.0f} us per camera-frame, "
+              "summed over the threads)")
+
+        decoded = [DecodedCamera(PlaybackCamera(take, n)) for n in take.cameras]
+        best = None
+        for _ in range(3):
+            summary, wall, _ = run_core(take_path, decoded, out)
+            best = wall if best is None else min(best, wall)
+        assert best is not None
+        print(f"process, decoding counted apart: {camera_frames / best:8.0f} camera-frames/s "
+              "(goal >= 4000)")
+        per = {k: getattr(summary.times, k) / camera_frames * 1e6
+               for k in ("detect", "track", "reconstruct", "write")}
+        print("per camera-frame, us: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
+              + " (reconstruct and write are per rig frame / cameras)")
+        del decoded
+
+        short, long_ = max(args.frames // 4, 25), args.frames
+        rss = [peak_rss_mb(take_path, n, out) for n in (short, long_)]
+        print(f"peak memory of `openmocap process`: {rss[0]:.0f} MB for {short} frames, "
+              f"{rss[1]:.0f} MB for {long_} frames (ratio {rss[1] / rss[0]:.2f})")
+
+
+if __name__ == "__main__":
+    main()

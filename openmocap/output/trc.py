@@ -1,0 +1,270 @@
+"""TRC marker files (SPEC section 4), the format OpenSim reads.
+
+Writing streams: :class:`TRCWriter` appends each frame to ``<final>.partial``
+and flushes it, and the file appears under its final name, complete, on
+``close()``. Reading (:func:`read_trc`) accepts the variants found in the wild.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from openmocap.errors import InputError
+from openmocap.output.atomic import atomic_output, write_atomic
+from openmocap.output.base import MarkerWriter
+from openmocap.types import Markers3D, MarkerTable
+
+HEADER_KEYS = (
+    "DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
+    "OrigDataRate", "OrigDataStartFrame", "OrigNumFrames",
+)
+DECIMALS = {"mm": 5, "cm": 6, "m": 8}
+"""Decimals written per unit: 0.01 µm whatever the unit (6 for any other unit)."""
+
+
+def _check_names(names: list[str]) -> None:
+    for name in names:
+        if not name.strip() or any(c in name for c in "\t\r\n"):
+            raise ValueError(f"marker name {name!r} is empty or holds a tab or line break")
+    if len(set(names)) != len(names):
+        raise ValueError(f"marker names repeat: {names}")
+
+
+def trc_header(file_name: str, names: list[str], rate: float, units: str, n_frames: int) -> str:
+    """The five header lines of a TRC file, each ending in a newline."""
+    rate_text = f"{rate:.10g}"
+    values = (rate_text, rate_text, n_frames, len(names), units, rate_text, 1, n_frames)
+    return "".join(
+        line + "\n"
+        for line in (
+            f"PathFileType\t4\t(X/Y/Z)\t{file_name}",
+            "\t".join(HEADER_KEYS),
+            "\t".join(str(v) for v in values),
+            "\t".join(["Frame#", "Time", *(f"{name}\t\t" for name in names)]),
+            "\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, len(names) + 1)),
+        )
+    )
+
+
+class _Rows:
+    """Formats frames as TRC data rows: one ``%`` format per row, no per-value Python code."""
+
+    def __init__(self, n_markers: int, rate: float, decimals: int) -> None:
+        self.n_markers = n_markers
+        self.rate = rate
+        self.template = "%d\t%.6f" + f"\t%.{decimals}f" * (3 * n_markers) + "\t\n"
+
+    def format(self, index: int, xyz: np.ndarray) -> str:
+        """Row of frame ``index`` (0-based; written as index + 1) from ``xyz`` (n, 3)."""
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if xyz.shape != (self.n_markers, 3):
+            raise ValueError(f"xyz must have shape ({self.n_markers}, 3), got {xyz.shape}")
+        if not np.isfinite(xyz).all():
+            xyz = np.where(np.isfinite(xyz).all(axis=1, keepdims=True), xyz, np.nan)
+        row = self.template % (index + 1, index / self.rate, *xyz.ravel().tolist())
+        return row.replace("nan", "")
+
+
+class TRCWriter(MarkerWriter):
+    """Streams frames to a TRC file that OpenSim loads.
+
+    Every :meth:`write` appends the frame's row to ``<path>.partial`` and
+    flushes it to the operating system, so a crash of this process keeps
+    every frame written (pass ``fsync=True`` to survive a power cut as well,
+    at a disk sync per frame). The partial file is itself a TRC whose header
+    says ``NumFrames 0``: :func:`read_trc` reads it as it is, and OpenSim once
+    it is renamed to end in ``.trc`` (OpenSim ignores NumFrames).
+
+    :meth:`close` writes the header with the true frame count and the rows
+    to a temporary file beside ``path``, syncs it and renames it to ``path``
+    (replacing a previous file), then removes the partial file.
+    :meth:`abort` never creates ``path`` (a file already there is left
+    alone); with ``keep_partial`` it keeps the partial file for recovery if
+    frames were written, else it removes it. Leaving a ``with`` block by an
+    exception keeps it, and so does dropping the writer without either, as a
+    crash would.
+
+    ``decimals`` defaults to :data:`DECIMALS` for the unit.
+    """
+
+    suffix = ".trc"
+
+    def __init__(
+        self,
+        path: str | Path,
+        names: list[str],
+        rate: float,
+        units: str = "mm",
+        *,
+        decimals: int | None = None,
+        fsync: bool = False,
+    ) -> None:
+        super().__init__(path, names, rate, units)
+        _check_names(self.names)
+        if not (self.rate > 0 and math.isfinite(self.rate)):
+            raise ValueError(f"rate must be a positive number of frames per second, got {rate}")
+        self.fsync = fsync
+        self.n_frames = 0
+        self.partial_path = self.path.with_name(self.path.name + ".partial")
+        self._rows = _Rows(len(self.names), self.rate, DECIMALS.get(units, 6)
+                           if decimals is None else decimals)
+        header = trc_header(self.path.name, self.names, self.rate, units, 0).encode()
+        self._header_size = len(header)
+        try:
+            self._file = open(self.partial_path, "wb")
+        except OSError as err:
+            raise InputError(self.path, f"cannot write: {err.strerror}") from None
+        self._file.write(header)
+        self._file.flush()
+
+    def write(self, markers: Markers3D) -> None:
+        if markers.names != self.names:
+            raise ValueError("markers.names differ from the writer's names")
+        self.write_xyz(markers.xyz)
+
+    def write_xyz(self, xyz: np.ndarray) -> None:
+        """Append one frame given as ``(n_markers, 3)`` positions (NaN for missing)."""
+        if self._file is None:
+            raise ValueError(f"{self.path}: write after close or abort")
+        self._file.write(self._rows.format(self.n_frames, xyz).encode())
+        self._file.flush()
+        if self.fsync:
+            os.fsync(self._file.fileno())
+        self.n_frames += 1
+
+    def close(self) -> None:
+        if self._file is None:
+            return
+        self._file.close()
+        self._file = None
+        header = trc_header(self.path.name, self.names, self.rate, self.units, self.n_frames)
+        with atomic_output(self.path) as out, open(self.partial_path, "rb") as rows:
+            out.write(header.encode())
+            rows.seek(self._header_size)
+            shutil.copyfileobj(rows, out, 1 << 20)
+        self.partial_path.unlink(missing_ok=True)
+
+    def abort(self, keep_partial: bool = False) -> None:
+        if self._file is None:
+            return
+        self._file.close()
+        self._file = None
+        if self.n_frames == 0 or not keep_partial:
+            self.partial_path.unlink(missing_ok=True)
+
+    def __del__(self) -> None:
+        file = getattr(self, "_file", None)
+        if file is not None:
+            file.close()
+
+
+def write_trc(path: str | Path, table: MarkerTable, *, decimals: int | None = None) -> None:
+    """Write a whole take at once, atomically (``path`` appears complete or not at all)."""
+    path = Path(path)
+    names = list(table.names)
+    _check_names(names)
+    xyz = np.asarray(table.xyz, dtype=np.float64).reshape(-1, len(names), 3)
+    rows = _Rows(len(names), float(table.rate),
+                 DECIMALS.get(table.units, 6) if decimals is None else decimals)
+    text = trc_header(path.name, names, float(table.rate), table.units, len(xyz)) + "".join(
+        rows.format(i, frame) for i, frame in enumerate(xyz)
+    )
+    write_atomic(path, text.encode())
+
+
+def read_trc(path: str | Path, *, zeros_missing: bool = False) -> MarkerTable:
+    """Read a TRC file into a :class:`MarkerTable` (positions in the file's units).
+
+    Tolerates what real files hold: blank fields and ``NaN`` tokens (any case)
+    for missing markers, CRLF line endings, trailing tabs and spaces, blank
+    lines, short or long rows, header counts (NumFrames, NumMarkers) that are
+    wrong, and no final newline. Markers are the names on line 4; frames are
+    the data rows in file order. With ``zeros_missing``, a marker whose three
+    coordinates are exactly 0 is missing too (some exporters write that).
+
+    Raises
+    ------
+    InputError
+        Naming the file (and line) when it cannot be read as a TRC file.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except OSError as err:
+        raise InputError(path, f"cannot read: {err.strerror}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    if not lines[0].startswith("PathFileType"):
+        raise InputError(f"{path}:1", "not a TRC file: line 1 does not start with PathFileType")
+    if len(lines) < 5:
+        raise InputError(f"{path}:{len(lines)}", "the header ends early: a TRC header has 5 lines")
+    header = dict(zip((k.strip() for k in lines[1].split("\t")),
+                      (v.strip() for v in lines[2].split("\t")), strict=False))
+    fields = lines[3].split("\t")
+    if fields[0].strip() != "Frame#":
+        raise InputError(f"{path}:4", "expected the marker names line, starting with Frame#")
+    names = [name.strip() for name in fields[2:] if name.strip()]
+    n_values = 3 * len(names)
+
+    # Line 5 holds X1 Y1 Z1 ...; a file without it starts its data there.
+    first = lines[4].split("\t", 1)[0].strip()
+    start = 4 if first and _parses(first) else 5
+    values, times = [], []
+    for number, line in enumerate(lines[start:], start=start + 1):
+        if not line.strip():
+            continue
+        tokens = line.split("\t")
+        times.append(_number(tokens[1]) if len(tokens) > 1 else math.nan)
+        coords = tokens[2 : 2 + n_values]
+        coords += [""] * (n_values - len(coords))
+        try:
+            values.append([float(t) if t.strip() else math.nan for t in coords])
+        except ValueError:
+            bad = next(t for t in coords if t.strip() and not _parses(t))
+            raise InputError(f"{path}:{number}", f"not a number: {bad.strip()!r}") from None
+    xyz = np.array(values, dtype=np.float64).reshape(len(values), len(names), 3)
+    if zeros_missing:
+        xyz[(xyz == 0).all(axis=2)] = np.nan
+    return MarkerTable(names, xyz, _rate(path, header, times), header.get("Units") or "mm")
+
+
+def _parses(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _number(token: str) -> float:
+    """``float(token)``, NaN if it is blank or not a number."""
+    try:
+        return float(token)
+    except ValueError:
+        return math.nan
+
+
+def _rate(path: Path, header: dict[str, str], times: list[float]) -> float:
+    """DataRate, else CameraRate, else the rate of the Time column."""
+    for key in ("DataRate", "CameraRate"):
+        try:
+            rate = float(header.get(key, ""))
+        except ValueError:
+            continue
+        if rate > 0 and math.isfinite(rate):
+            return rate
+    steps = np.diff(np.asarray(times, dtype=np.float64))
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    if len(steps) == 0:
+        raise InputError(f"{path}:3", "no valid DataRate, and no Time column to infer it from")
+    return float(1.0 / np.median(steps))

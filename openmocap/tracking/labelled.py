@@ -1,0 +1,324 @@
+"""Labelled POIs in one camera: frame 0's binding, then a 2D tracker.
+
+And :class:`Feedback3D`: where the reconstruction placed a marker that a
+camera's tracker lost or followed onto another marker, the tracker is put
+back on the POI at the marker's projection.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from openmocap.labels.labels_file import bind_labels
+from openmocap.reconstruction.triangulation import (
+    CameraArrays,
+    project_points,
+    triangulate,
+    undistort_points,
+)
+from openmocap.tracking.base import Tracker2D
+from openmocap.types import CameraView, Markers3D, POIs, Tracked2D
+
+
+class LabelTracking:
+    """One camera's labels: bound to POIs in the first frame, then tracked.
+
+    ``clicks`` maps label -> (x, y) px in the first frame (SPEC section 3);
+    a label with no POI within ``bind_distance`` px, or not clicked in this
+    camera, starts unseen (NaN). With ``merge_ratio``, a label whose POI is
+    that many times larger than its usual area (a running mean) is on a
+    blob that merges it with another marker: the label follows the blob but
+    is not counted as measured, since the blob's centroid is neither marker.
+    """
+
+    def __init__(
+        self,
+        tracker: Tracker2D,
+        names: list[str],
+        clicks: dict[str, tuple[float, float]],
+        bind_distance: float,
+        dt: float,
+        merge_ratio: float | None = None,
+    ) -> None:
+        self.tracker = tracker
+        self.names = list(names)
+        self.clicks = clicks
+        self.bind_distance = bind_distance
+        self.dt = dt
+        self.merge_ratio = merge_ratio
+        self.area = np.full(len(names), np.nan)
+        """(m,) px: each label's usual blob area in this camera, NaN until measured."""
+        self.started = False
+
+    def step(self, pois: POIs) -> Tracked2D:
+        """This frame's labelled state; names the measured POIs in ``pois.labels``."""
+        if self.started:
+            tracked = self.tracker.update(pois)
+        else:
+            tracked = self._start(pois)
+        rows, columns = _matched(tracked, pois.xy)
+        area = pois.area[columns].astype(np.float64)
+        if self.merge_ratio is not None:
+            merged = area > self.merge_ratio * self.area[rows]  # NaN area: never merged
+            tracked.measured[rows[merged]] = False
+            rows, columns, area = rows[~merged], columns[~merged], area[~merged]
+        usual = self.area[rows]
+        self.area[rows] = np.where(np.isnan(usual), area, 0.9 * usual + 0.1 * area)
+        pois.labels[columns] = [self.names[i] for i in rows]
+        return tracked
+
+    def accepts(self, rows: np.ndarray, area: np.ndarray) -> np.ndarray:
+        """(k, n) bool: whether label ``rows[i]`` may take a POI of ``area[j]`` px."""
+        if self.merge_ratio is None:
+            return np.ones((len(rows), len(area)), dtype=bool)
+        limit = self.merge_ratio * self.area[rows]
+        return ~(area[None, :] > limit[:, None])
+
+    def _start(self, pois: POIs) -> Tracked2D:
+        self.started = True
+        bound = bind_labels(self.clicks, pois.xy, self.bind_distance)
+        xy = np.full((len(self.names), 2), np.nan)
+        rows = [i for i, name in enumerate(self.names) if name in bound]
+        xy[rows] = pois.xy[[bound[self.names[i]] for i in rows]]
+        measured = np.zeros(len(self.names), dtype=bool)
+        measured[rows] = True
+        self.tracker.start(self.names, xy, self.dt)
+        return Tracked2D(list(self.names), xy, measured)
+
+
+def _matched(tracked: Tracked2D, pois_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(label rows, POI rows) of the measured labels: the POI at each one's position."""
+    rows = np.flatnonzero(tracked.measured)
+    if len(rows) == 0 or len(pois_xy) == 0:
+        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    gap = np.abs(tracked.xy[rows, None, :] - pois_xy[None, :, :]).max(axis=2)
+    columns = np.argmin(gap, axis=1)
+    exact = gap[np.arange(len(rows)), columns] <= 1e-9
+    return rows[exact], columns[exact]
+
+
+JITTER_MM = 10.0
+"""How far a marker may stray from a constant-velocity prediction, whatever the rate, mm."""
+MAX_ACCELERATION = 15_000.0
+"""How fast a marker's velocity is taken to change while it is missing, mm/s^2."""
+
+
+class Feedback3D:
+    """The 3D result keeping every camera's labels on their markers.
+
+    Each frame:
+
+    - :meth:`before` (after 2D tracking, before reconstruction) withdraws a
+      camera's measurement of a label that lies too far from the projection
+      of the label's predicted 3D position (constant velocity from where it
+      was last reconstructed, for up to ``max_coast`` frames): that camera's
+      tracker has followed something else, and restarts from the projection.
+      The tolerance is ``2 * radius_px`` plus :meth:`allowance` at the
+      marker's depth.
+    - :meth:`after` (after reconstruction) gives every reconstructed marker
+      that a camera did not contribute to the free POI nearest its
+      projection, within ``radius_px`` and unambiguous (no other marker
+      projects as near). A label measured in one camera only is looked for
+      in the others: a free POI near its epipolar line in a second camera
+      whose triangulation a third camera confirms, the only such candidate.
+      Returns the markers that gained cameras, to triangulate again.
+    - :meth:`remember` keeps the frame's final positions for the next prediction.
+    """
+
+    def __init__(
+        self,
+        rig: CameraArrays,
+        tracking: list[LabelTracking],
+        radius_px: float,
+        dt: float,
+        mm_per_unit: float = 1.0,
+        max_coast: int = 50,
+    ) -> None:
+        self.rig = rig
+        self.tracking = tracking
+        self.trackers = [t.tracker for t in tracking]
+        self.radius = radius_px
+        self.dt = dt
+        self.mm_per_unit = mm_per_unit
+        self.max_coast = max_coast
+        self._position: np.ndarray | None = None  # (m, 3) where last reconstructed
+        self._velocity: np.ndarray | None = None  # (m, 3) per frame
+        self._age: np.ndarray | None = None  # (m,) frames since then
+
+    def predict(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """((m, 3) predicted positions, NaN where unknown; (m,) frames since last seen)."""
+        if self._position is None:
+            return None
+        age = self._age + 1  # frames from the last reconstruction to this one
+        predicted = self._position + self._velocity * age[:, None]
+        predicted[age > self.max_coast] = np.nan
+        return predicted, age
+
+    def before(self, views: list[CameraView]) -> None:
+        prediction = self.predict()
+        if prediction is None or not np.isfinite(prediction[0]).any():
+            return
+        predicted, age = prediction
+        projected = project_points(self.rig, predicted)
+        # The allowance in pixels: mm at the marker's depth in each camera.
+        depth = np.einsum("cij,nj->cni", self.rig.R, predicted)[..., 2] + self.rig.t[:, None, 2]
+        px_per_mm = self.rig.K[:, 0, 0, None] / (depth * self.mm_per_unit)
+        tolerance = 2 * self.radius + self.allowance(age)[None, :] * px_per_mm
+        for c, view in enumerate(views):
+            tracked = view.tracked
+            assert tracked is not None
+            distance = np.linalg.norm(tracked.xy - projected[c], axis=1)
+            astray = np.flatnonzero(tracked.measured & (distance > tolerance[c]))
+            if len(astray):
+                self._withdraw(c, tracked, astray, projected[c, astray])
+
+    def allowance(self, age: np.ndarray) -> np.ndarray:
+        """(m,) mm: how far from its prediction a marker missing ``age`` frames may be."""
+        return JITTER_MM + 0.5 * MAX_ACCELERATION * (age * self.dt) ** 2
+
+    def after(self, views: list[CameraView], markers: Markers3D) -> np.ndarray:
+        gained = np.zeros(len(markers.names), dtype=bool)
+        found = np.isfinite(markers.xyz).all(axis=1)
+        projected = project_points(self.rig, markers.xyz)  # (C, m, 2)
+        free = [self._free(c, v, markers, projected[c], found) for c, v in enumerate(views)]
+        for c, view in enumerate(views):
+            tracked = view.tracked
+            assert tracked is not None
+            want = np.flatnonzero(found & ~markers.cameras[:, c])
+            if len(want) == 0:
+                continue
+            allowed = self.tracking[c].accepts(want, view.pois.area[free[c]])
+            take, where = _nearest(
+                projected[c, want], view.pois.xy[free[c]], self.radius, allowed
+            )
+            if len(take):
+                self._give(c, tracked, want[take], view.pois.xy[free[c][where]])
+                gained[want[take]] = True
+                free[c] = np.delete(free[c], where)
+            rejected = np.setdiff1d(want[tracked.measured[want]], want[take])
+            if len(rejected):
+                self._withdraw(c, tracked, rejected, projected[c, rejected])
+        measured = np.stack([v.tracked.measured for v in views])  # type: ignore[union-attr]
+        for row in np.flatnonzero(~found & (measured.sum(axis=0) == 1)):
+            gained[row] |= self._seed(views, free, row, int(np.argmax(measured[:, row])))
+        return gained
+
+    def remember(self, markers: Markers3D) -> None:
+        xyz = markers.xyz
+        seen = np.isfinite(xyz).all(axis=1)
+        if self._position is None:
+            self._position = xyz.copy()
+            self._velocity = np.zeros_like(xyz)
+            self._age = np.where(seen, 0, self.max_coast + 1)
+            return
+        first = seen & (self._age > self.max_coast)
+        again = seen & ~first
+        steps = (self._age[again] + 1)[:, None]
+        self._velocity[again] = (xyz[again] - self._position[again]) / steps
+        self._velocity[first] = 0.0
+        self._position[seen] = xyz[seen]
+        self._age += 1
+        self._age[seen] = 0
+
+    def _free(
+        self, c: int, view: CameraView, markers: Markers3D, projected: np.ndarray,
+        found: np.ndarray,
+    ) -> np.ndarray:
+        """POIs of camera ``c`` that no used label sits on and no two markers project near."""
+        tracked = view.tracked
+        assert tracked is not None
+        free = _free_pois(view.pois.xy, tracked, markers.cameras[:, c])
+        return free[_unambiguous(view.pois.xy[free], projected[found], self.radius)]
+
+    def _seed(self, views: list[CameraView], free: list[np.ndarray], row: int, a: int) -> bool:
+        """Find label ``row``, measured in camera ``a`` only, in two more cameras.
+
+        Every free POI of every other camera is a candidate partner; a
+        candidate whose two-view triangulation reprojects within half the
+        radius, and that a free POI of some third camera confirms, counts.
+        The label is given only if all such candidates agree (within 10 mm).
+        """
+        point = views[a].tracked.xy[row]  # type: ignore[union-attr]
+        owner = np.concatenate([np.full(len(f), b) for b, f in enumerate(free) if b != a] or [[]])
+        index = np.concatenate([f for b, f in enumerate(free) if b != a] or [[]]).astype(int)
+        n = len(owner)
+        if n == 0:
+            return False
+        owner = owner.astype(int)
+        pixels = np.full((len(views), n, 2), np.nan)
+        pixels[a] = point
+        for b in np.unique(owner):
+            pick = owner == b
+            pixels[b, pick] = views[b].pois.xy[index[pick]]
+        xyz = triangulate(undistort_points(self.rig, pixels), self.rig.extrinsics)
+        projected = project_points(self.rig, xyz)  # (C, n, 2)
+        tight = self.radius / 2
+        pair_ok = np.nanmax(np.linalg.norm(projected - pixels, axis=2), axis=0) <= tight
+        confirm = np.full((len(views), n), -1)  # the confirming POI of each camera, or -1
+        for c in range(len(views)):
+            if c == a or len(free[c]) == 0:
+                continue
+            gap = np.linalg.norm(
+                projected[c][:, None, :] - views[c].pois.xy[free[c]][None, :, :], axis=2
+            )
+            nearest = np.argmin(gap, axis=1)
+            ok = (gap[np.arange(n), nearest] <= tight) & (owner != c) & pair_ok
+            confirm[c, ok] = free[c][nearest[ok]]
+        good = np.flatnonzero((confirm >= 0).any(axis=0))
+        if len(good) == 0 or np.ptp(xyz[good], axis=0).max() > 10.0:  # none, or ambiguous
+            return False
+        k = good[0]
+        chosen = [(int(owner[k]), int(index[k]))]
+        chosen += [(c, int(confirm[c, k])) for c in np.flatnonzero(confirm[:, k] >= 0)]
+        for c, i in chosen:
+            tracked = views[c].tracked
+            assert tracked is not None
+            self._give(c, tracked, np.array([row]), views[c].pois.xy[[i]])
+            free[c] = free[c][free[c] != i]
+        return True
+
+    def _give(self, c: int, tracked: Tracked2D, rows: np.ndarray, xy: np.ndarray) -> None:
+        self.trackers[c].correct(rows, xy, measured=True)
+        tracked.xy[rows] = xy
+        tracked.measured[rows] = True
+
+    def _withdraw(self, c: int, tracked: Tracked2D, rows: np.ndarray, xy: np.ndarray) -> None:
+        self.trackers[c].correct(rows, xy, measured=False)
+        tracked.xy[rows] = xy
+        tracked.measured[rows] = False
+
+
+def _unambiguous(pois_xy: np.ndarray, projections: np.ndarray, radius: float) -> np.ndarray:
+    """(n,) bool: POIs that at most one marker projects within ``radius`` of."""
+    if len(pois_xy) == 0:
+        return np.zeros(0, dtype=bool)
+    near = np.linalg.norm(pois_xy[:, None, :] - projections[None, :, :], axis=2) <= radius
+    return near.sum(axis=1) <= 1
+
+
+def _free_pois(pois_xy: np.ndarray, tracked: Tracked2D, used: np.ndarray) -> np.ndarray:
+    """Indices of the POIs no label that the reconstruction used is sitting on."""
+    taken = tracked.xy[used & tracked.measured]
+    if len(taken) == 0 or len(pois_xy) == 0:
+        return np.arange(len(pois_xy))
+    gap = np.abs(pois_xy[:, None, :] - taken[None, :, :]).max(axis=2).min(axis=1)
+    return np.flatnonzero(gap > 1e-6)
+
+
+def _nearest(
+    targets: np.ndarray, points: np.ndarray, radius: float, allowed: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gated one-to-one pairing: (target rows, point rows) within ``radius``
+    (and ``allowed``, a ``(targets, points)`` mask)."""
+    if len(targets) == 0 or len(points) == 0:
+        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    distance = np.linalg.norm(targets[:, None, :] - points[None, :, :], axis=2)
+    inside = distance <= radius
+    if allowed is not None:
+        inside &= allowed
+    if not inside.any():
+        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    rows, cols = linear_sum_assignment(np.where(inside, distance, 1e6))
+    keep = inside[rows, cols]
+    return rows[keep], cols[keep]
