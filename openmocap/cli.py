@@ -256,8 +256,7 @@ class _progress:
 
     def __call__(self, done: int, total: int) -> None:
         self.bar.total = total
-        self.bar.n = done
-        self.bar.refresh()
+        self.bar.update(done - self.bar.n)
 
     def update(self, n: int) -> None:
         self.bar.update(n)
