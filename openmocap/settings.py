@@ -9,7 +9,6 @@ four or five metres away sees.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from typing import Any
 import tomli_w
 
 from openmocap.errors import InputError
+from openmocap.toml_file import read_toml
 
 
 @dataclass
@@ -101,14 +101,7 @@ class Settings:
 
     @classmethod
     def load(cls, path: str | Path) -> Settings:
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(path, "settings file not found") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-            raise InputError(path, f"malformed TOML: {err}") from None
-        return cls.from_dict(data, str(path))
+        return cls.from_dict(read_toml(path, "settings file"), str(path))
 
     def update(self, data: dict[str, Any], where: str = "settings") -> None:
         """Overwrite fields from a nested dict, checking names and types."""

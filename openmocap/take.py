@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 
 from openmocap.errors import InputError
+from openmocap.toml_file import read_toml
 
 DEFAULT_RATE = 100.0
 VIDEO_SUFFIXES = (".avi", ".mkv", ".mp4", ".mov")
@@ -53,10 +53,7 @@ def open_take(path: str | Path, rate: float | None = None) -> Take:
     take_rate, names = DEFAULT_RATE, None
     manifest = path / "take.toml"
     if manifest.exists():
-        try:
-            data = tomllib.loads(manifest.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-            raise InputError(manifest, f"malformed TOML: {err}") from None
+        data = read_toml(manifest, "take.toml")
         take_rate = data.get("rate", DEFAULT_RATE)
         names = data.get("cameras")
         if not isinstance(take_rate, int | float) or isinstance(take_rate, bool) or take_rate <= 0:

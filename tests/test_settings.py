@@ -9,7 +9,7 @@ from openmocap.settings import Settings, preset
 def test_defaults_are_the_originals_tracker_and_accept_small_markers() -> None:
     s = Settings()
     assert (s.tracking.alpha, s.tracking.beta) == (1.0, 0.8)
-    assert s.tracking.gate_px(640, 480) == pytest.approx(40.0)
+    assert s.tracking.gate_px(640, 480) == pytest.approx(12.0)  # 1.5 % of the diagonal
     low, high = s.detection.area_limits(640, 480)
     assert low <= 2.0 and high >= 3.1416 * 20**2  # 2 px to 40 px across
 
@@ -20,6 +20,8 @@ def test_thesis_preset_keeps_the_original_values() -> None:
     assert s.detection.min_area_pct == 0.005 and s.detection.max_area_pct == 0.4
     low, _ = s.detection.area_limits(640, 480)
     assert low == pytest.approx(15.36)
+    assert s.tracking.gate_px(640, 480) == pytest.approx(40.0)  # 5 % of the diagonal
+    assert not s.tracking.feedback  # each camera tracks alone
 
 
 def test_round_trip_through_toml(tmp_path: Path) -> None:

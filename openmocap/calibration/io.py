@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +11,7 @@ import tomli_w
 from openmocap.calibration.camera import Calibration, CameraModel
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
+from openmocap.toml_file import read_toml
 
 UNITS = ("mm", "cm", "m")
 _CAMERA_KEYS = ("name", "size", "matrix", "distortions", "rotation", "translation")
@@ -20,12 +20,7 @@ _CAMERA_KEYS = ("name", "size", "matrix", "distortions", "rotation", "translatio
 def load_calibration(path: str | Path) -> Calibration:
     """Read a calibration file; raises :class:`InputError` naming the file and the problem."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "calibration file not found") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise InputError(path, f"malformed TOML: {err}") from None
+    data = read_toml(path, "calibration file")
     metadata = dict(data.get("metadata", {}))
     units = metadata.pop("units", "mm")
     if units not in UNITS:

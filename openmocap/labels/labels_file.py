@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ from scipy.optimize import linear_sum_assignment
 
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
+from openmocap.toml_file import read_toml
 
 Labels = dict[str, dict[str, tuple[float, float]]]
 """camera name -> label name -> (x, y) pixel in frame 0."""
@@ -18,12 +18,7 @@ Labels = dict[str, dict[str, tuple[float, float]]]
 
 def read_labels(path: str | Path) -> Labels:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "labels file not found") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise InputError(path, f"malformed TOML: {err}") from None
+    data = read_toml(path, "labels file")
     labels: Labels = {}
     for camera, table in data.items():
         if not isinstance(table, dict):
