@@ -213,7 +213,9 @@ def test_take_layout(take: Path) -> None:
     for k, name in enumerate(meta["cameras"]):
         expected = {truth.names[m]: truth.pixels[k, 0, m].tolist()
                     for m in np.flatnonzero(truth.visible[k, 0])}
-        assert labels[name] == pytest.approx(expected)
+        assert sorted(labels[name]) == sorted(expected)
+        for marker, xy in expected.items():
+            np.testing.assert_allclose(labels[name][marker], xy, atol=1e-9)
 
 
 def test_rendered_centroids_match_the_projections(take: Path) -> None:
