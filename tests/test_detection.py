@@ -7,9 +7,11 @@ import threading
 import cv2
 import numpy as np
 import pytest
+from numba.core.registry import CPUDispatcher
 
 from openmocap.settings import DetectionSettings
 from openmocap.synthetic.render import RenderStyle, isolated_markers_scene, render_markers
+from openmocap.tracking import threshold as threshold_module
 from openmocap.tracking.threshold import (
     ThresholdDetector,
     blobs_from_runs,
@@ -79,6 +81,29 @@ def special_images() -> list[np.ndarray]:
     ]
 
 
+def chunk_boundary_images() -> list[np.ndarray]:
+    """Rows read 64 pixels at a time: widths around multiples of 64, runs that start, end
+    or pass at the chunk edges, rows with a run per pixel pair, and far more runs than the
+    kernel's first buffer holds."""
+    rng = np.random.default_rng(8)
+    images = []
+    for w in (63, 64, 65, 127, 128, 129, 191, 200):
+        image = np.where(rng.random((6, w)) < 0.7, rng.integers(81, 256, (6, w)), 0)
+        images.append(image.astype(np.uint8))
+    edges = np.zeros((8, 130), np.uint8)
+    edges[0, 63] = edges[0, 64] = edges[1, 64] = edges[2, 63] = edges[3, 127:129] = 200
+    edges[4, 60:70] = edges[5, 0:64] = edges[6, 64:128] = edges[7, 1:129] = 200
+    edges[5, 129] = edges[6, 0] = 200
+    images.append(edges)
+    full = np.full((3, 192), 150, np.uint8)  # whole-chunk runs across chunks and rows
+    full[1, 64] = 0
+    images.append(full)
+    stripes = np.zeros((40, 301), np.uint8)  # 151 runs per row, 6040 runs in all
+    stripes[::2, ::2] = stripes[1::2, 1::2] = 180
+    images.append(stripes)
+    return images
+
+
 def random_images(count: int, seed: int) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     images = []
@@ -90,7 +115,7 @@ def random_images(count: int, seed: int) -> list[np.ndarray]:
     return images
 
 
-CASES = special_images() + random_images(150, seed=1)
+CASES = special_images() + chunk_boundary_images() + random_images(150, seed=1)
 
 
 def check_against_opencv(image: np.ndarray, threshold: int) -> None:
@@ -122,7 +147,7 @@ def test_components_match_opencv_on_grey_images_at_many_thresholds() -> None:
 
 
 def test_runs_are_the_bright_intervals_of_each_row() -> None:
-    for image in CASES[:40]:
+    for image in CASES[:60]:
         runs = find_runs(image, 80)
         assert runs.dtype == np.int32 and runs.shape[1] == 3
         rebuilt = np.zeros(image.shape, bool)
@@ -169,8 +194,7 @@ def test_weighted_centroid_is_sub_pixel_and_binary_is_not() -> None:
     np.testing.assert_allclose(weighted, expected)
 
 
-def test_wide_images_use_the_unpacked_weight_sums() -> None:
-    # 5000 px rows overflow the packed per-run sums, so the float path is taken.
+def test_wide_rows_and_a_run_the_whole_width() -> None:
     rng = np.random.default_rng(4)
     image = np.where(rng.random((3, 5000)) < 0.5, rng.integers(81, 256, (3, 5000)), 0)
     image = image.astype(np.uint8)
@@ -187,6 +211,26 @@ def test_views_and_non_contiguous_images() -> None:
     crop = image[3:20, 5:25]
     np.testing.assert_array_equal(detect_blobs(crop, 80).xy,
                                   detect_blobs(crop.copy(), 80).xy)
+
+
+def test_read_only_and_big_images() -> None:
+    image = np.zeros((1080, 1920), np.uint8)
+    image[500:520, 1000:1030] = 200
+    image[0, :] = 100  # a run the whole first row
+    frozen = image.copy()
+    frozen.flags.writeable = False
+    for view in (image, frozen):
+        pois = detect_blobs(view, 80)
+        np.testing.assert_array_equal(pois.area, [1920, 600])
+        np.testing.assert_allclose(pois.xy, [[959.5, 0.0], [1014.5, 509.5]])
+
+
+def test_kernels_release_the_gil() -> None:
+    # One detection thread per camera: the compiled kernels must run without the GIL.
+    kernels = [k for k in vars(threshold_module).values() if isinstance(k, CPUDispatcher)]
+    assert len(kernels) >= 5
+    for kernel in kernels:
+        assert kernel.targetoptions.get("nogil") is True, kernel.__name__
 
 
 def test_bad_arguments_raise() -> None:
@@ -251,7 +295,7 @@ def test_detector_uses_the_settings_area_limits_in_percent() -> None:
         ThresholdDetector(DetectionSettings(centroid="mean"))
 
 
-def test_concurrent_threads_do_not_share_scratch_buffers() -> None:
+def test_concurrent_threads_get_their_own_results() -> None:
     images = [render_markers((160, 120), np.array([[40.3 + 9 * k, 60.7]]), np.array([3.0]),
                              np.random.default_rng(k)) for k in range(4)]
     expected = [detect_blobs(image, 80).xy for image in images]

@@ -90,6 +90,13 @@ class TRCWriter(MarkerWriter):
     crash would.
 
     ``decimals`` defaults to :data:`DECIMALS` for the unit.
+
+    Names may grow during a take (markers found as they appear): a frame
+    whose ``markers.names`` extends the writer's names adds those columns
+    from then on; :meth:`close` writes the header with every name and pads
+    the earlier rows with empty fields (missing), so every row has
+    ``2 + 3 n`` fields. The partial file's header keeps the names known when
+    it was opened (its longer rows read fine: extra fields are ignored).
     """
 
     suffix = ".trc"
@@ -111,8 +118,9 @@ class TRCWriter(MarkerWriter):
         self.fsync = fsync
         self.n_frames = 0
         self.partial_path = self.path.with_name(self.path.name + ".partial")
-        self._rows = _Rows(len(self.names), self.rate, DECIMALS.get(units, 6)
-                           if decimals is None else decimals)
+        self._decimals = DECIMALS.get(units, 6) if decimals is None else decimals
+        self._rows = _Rows(len(self.names), self.rate, self._decimals)
+        self._widths: list[list[int]] = [[len(self.names), 0]]  # [markers, rows] runs
         header = trc_header(self.path.name, self.names, self.rate, units, 0).encode()
         self._header_size = len(header)
         try:
@@ -124,18 +132,33 @@ class TRCWriter(MarkerWriter):
 
     def write(self, markers: Markers3D) -> None:
         if markers.names != self.names:
-            raise ValueError("markers.names differ from the writer's names")
+            if markers.names[: len(self.names)] != self.names:
+                raise ValueError("markers.names differ from the writer's names")
+            self.grow(markers.names)
         self.write_xyz(markers.xyz)
+
+    def grow(self, names: list[str]) -> None:
+        """Add the columns ``names[len(self.names):]`` for the frames written from now on."""
+        if names[: len(self.names)] != self.names:
+            raise ValueError("new names must extend the writer's names")
+        _check_names(list(names))
+        self.names = list(names)
+        self._rows = _Rows(len(self.names), self.rate, self._decimals)
+        self._widths.append([len(self.names), 0])
 
     def write_xyz(self, xyz: np.ndarray) -> None:
         """Append one frame given as ``(n_markers, 3)`` positions (NaN for missing)."""
         if self._file is None:
             raise ValueError(f"{self.path}: write after close or abort")
-        self._file.write(self._rows.format(self.n_frames, xyz).encode())
-        self._file.flush()
-        if self.fsync:
-            os.fsync(self._file.fileno())
+        try:
+            self._file.write(self._rows.format(self.n_frames, xyz).encode())
+            self._file.flush()
+            if self.fsync:
+                os.fsync(self._file.fileno())
+        except OSError as err:
+            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
         self.n_frames += 1
+        self._widths[-1][1] += 1
 
     def close(self) -> None:
         if self._file is None:
@@ -146,13 +169,23 @@ class TRCWriter(MarkerWriter):
         with atomic_output(self.path) as out, open(self.partial_path, "rb") as rows:
             out.write(header.encode())
             rows.seek(self._header_size)
-            shutil.copyfileobj(rows, out, 1 << 20)
+            n = len(self.names)
+            for width, count in self._widths:
+                if width == n:
+                    shutil.copyfileobj(rows, out, 1 << 20)
+                    break
+                pad = b"\t" * (3 * (n - width)) + b"\n"
+                for _ in range(count):
+                    out.write(rows.readline()[:-1] + pad)
         self.partial_path.unlink(missing_ok=True)
 
     def abort(self, keep_partial: bool = False) -> None:
         if self._file is None:
             return
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError:  # the flush of what a full disk refused fails again: drop it
+            pass
         self._file = None
         if self.n_frames == 0 or not keep_partial:
             self.partial_path.unlink(missing_ok=True)

@@ -1,27 +1,26 @@
 """Marker detection: threshold -> connected components -> area filter -> centroid.
 
-The original program's method (thesis sections 3.4, 3.5 and 4.2), computed on
-horizontal *runs* of bright pixels rather than on a label image, so that a frame
-costs a few OpenCV passes plus numpy work proportional to the bright pixels:
+The original program's method (thesis sections 3.4, 3.5 and 4.2), computed by
+compiled kernels (numba, ``nogil`` so each camera's detection thread runs in
+parallel) on horizontal *runs* of bright pixels rather than on a label image:
 
-1. ``cv2.threshold`` (to zero) writes the frame, read as one long line, into a
-   scratch buffer, and ``cv2.findNonZero`` lists the bright pixels of that line:
-   their flat indices ``row * width + x``, ascending. Consecutive indices form a
-   run (split where a run would wrap from one row's end to the next's start).
+1. Each row is read 64 pixels at a time as a 64-bit mask of the pixels above
+   the threshold (one vector compare); a dark row costs a few such compares,
+   and run starts and ends come from the masks' bit transitions, so only the
+   bright pixels are visited one by one (for the weighted sums).
 2. A run touches the runs of the row above that overlap its column range
-   widened by one pixel (8-connectivity): a consecutive range of runs whose
-   first member ``np.searchsorted`` finds.
-3. Touching runs are joined by a vectorized union-find over run indices:
-   pointer jumping over "first run above" links, then, only where a run
-   touches several runs above (a U closing), min-label propagation over those
-   extra links.
-4. Per-blob sums come from ``np.bincount`` over runs, from per-run sums made
-   with one ``np.add.reduceat``; blobs outside the area limits are dropped and
-   the rest get a centroid.
+   widened by one pixel (8-connectivity); touching runs are joined by
+   union-find that keeps the smaller run index as the root, so every run ends
+   up labelled with its component's first run in raster order.
+3. Per-run sums (pixel count, weight, weight * x, weight * y) are added per
+   component; components outside the area limits are dropped and the rest
+   get a centroid, in raster order of their first pixel (OpenCV's order).
 
-Cost: one threshold pass and one ``findNonZero`` over the frame, then numpy
-work proportional to the bright pixels and runs, with no Python loop per pixel,
-run or blob (``benchmarks/bench_detection.py`` prints the figures).
+Cost: one pass over the frame, about as long as one ``cv2.threshold``, plus
+work proportional to the bright pixels and runs (``benchmarks/bench_detection.py``
+prints the figures). The kernels are compiled on first use (seconds) and cached
+on disk by numba (in ``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``);
+:class:`ThresholdDetector` compiles or loads them when it is constructed.
 
 Centroids (pixel ``image[r, c]`` is at ``(x, y) = (c, r)``):
 
@@ -37,10 +36,10 @@ A camera that sends run-length "stripes" instead of images can feed them to
 
 from __future__ import annotations
 
-import threading
-
-import cv2
 import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 from openmocap.settings import DetectionSettings
 from openmocap.tracking.base import Detector
@@ -48,21 +47,287 @@ from openmocap.types import POIs
 
 CENTROIDS = ("weighted", "binary")
 
-_WEIGHT_BITS = 20
-"""Per-run sums of pixel weights and of weight * key are packed in one int64 (see
-:func:`_run_sums`): the weight sum in the low bits."""
+_CHUNK = 64
+"""Pixels read as one bit mask by :func:`_bright_bits`."""
 
-_buffers = threading.local()
+_ONES = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+_kernel = njit(cache=True, nogil=True, error_model="numpy")
+
+
+@intrinsic
+def _bright_bits(typingctx, line, start, threshold):
+    """uint64 whose bit k is set when ``line[start + k] > threshold``, k < 64.
+
+    ``line``: C-contiguous uint8 (n,) with ``start + 64 <= n`` (not checked).
+    """
+    if not (
+        isinstance(line, types.Array)
+        and line.dtype == types.uint8
+        and line.ndim == 1
+        and line.layout == "C"
+    ):
+        return None
+    sig = types.uint64(line, start, threshold)
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, args[0])
+        start = context.cast(builder, args[1], signature.args[1], types.intp)
+        level = context.cast(builder, args[2], signature.args[2], types.uint8)
+        vector = ir.VectorType(ir.IntType(8), _CHUNK)
+        address = builder.bitcast(builder.gep(array.data, [start]), vector.as_pointer())
+        pixels = builder.load(address, align=1)
+        first = builder.insert_element(
+            ir.Constant(vector, ir.Undefined), level, ir.Constant(ir.IntType(32), 0)
+        )
+        levels = builder.shuffle_vector(
+            first,
+            ir.Constant(vector, ir.Undefined),
+            ir.Constant(ir.VectorType(ir.IntType(32), _CHUNK), [0] * _CHUNK),
+        )
+        return builder.bitcast(builder.icmp_unsigned(">", pixels, levels), ir.IntType(_CHUNK))
+
+    return sig, codegen
+
+
+@intrinsic
+def _low_zeros(typingctx, bits):
+    """Trailing zero bits of a non-zero uint64, as int64."""
+    if bits != types.uint64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        count = builder.cttz(args[0], ir.Constant(ir.IntType(1), 1))
+        return context.cast(builder, count, types.uint64, types.int64)
+
+    return types.int64(bits), codegen
+
+
+@_kernel
+def _grown(runs):
+    """``runs`` (n, 3) copied into a table twice as long."""
+    bigger = np.empty((2 * len(runs), 3), runs.dtype)
+    for i in range(len(runs)):
+        for j in range(3):
+            bigger[i, j] = runs[i, j]
+    return bigger
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put(runs, n, row, x_start, x_end):
+    runs[n, 0] = row
+    runs[n, 1] = x_start
+    runs[n, 2] = x_end
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _chunk_runs(bits, c, open_at, runs, n, row):
+    """Write the runs that the bit mask ``bits`` of pixels ``c, ..., c + 63`` of ``row``
+    closes at ``runs[n:]``; ``open_at`` is where a run open on entry started (-1 if
+    none). Returns the new run count and where the run left open started (or -1)."""
+    if open_at >= 0:
+        if bits == _ONES:
+            return n, open_at
+        end = _low_zeros(~bits)
+        _put(runs, n, row, open_at, c + end)
+        n += 1
+        bits &= _ONES << np.uint64(end)
+    while bits:
+        begin = _low_zeros(bits)
+        dark = ~bits & (_ONES << np.uint64(begin))
+        if not dark:
+            return n, c + begin
+        end = _low_zeros(dark)
+        _put(runs, n, row, c + begin, c + end)
+        n += 1
+        bits &= _ONES << np.uint64(end)
+    return n, -1
+
+
+@_kernel
+def _tail_bits(line, c, level):
+    """Bit k set when ``line[c + k] > level``, for the fewer than 64 pixels from c on."""
+    bits = np.uint64(0)
+    for k in range(len(line) - c):
+        if line[c + k] > level:
+            bits |= np.uint64(1) << np.uint64(k)
+    return bits
+
+
+@_kernel
+def _scan(image, threshold):
+    """Runs ``[row, x_start, x_end)`` (n, 3) int64, in raster order, of the pixels
+    > ``threshold`` in a C-contiguous uint8 (h, w) image."""
+    h, w = image.shape
+    level = np.uint8(min(max(threshold, 0), 255))
+    runs = np.empty((1024, 3), np.int64)
+    n = row = np.int64(0)
+    while True:
+        n, row = _scan_rows(image, level, runs, n, row)
+        if row == h:
+            return runs[:n]
+        runs = _grown(runs)
+
+
+@_kernel
+def _scan_rows(image, level, runs, n, first):
+    """Write the runs of rows ``first``, ... at ``runs[n:]`` while there is room for a
+    whole row's; return the run count and the first row not scanned."""
+    h, w = image.shape
+    for r in range(first, h):
+        if n + (w + 1) // 2 > len(runs):
+            return n, r
+        line = image[r]
+        open_at = -1  # start of a run that goes on past the pixels read so far
+        full = w - w % _CHUNK
+        for c in range(0, full, _CHUNK):
+            bits = _bright_bits(line, c, level)
+            if bits or open_at >= 0:
+                n, open_at = _chunk_runs(bits, c, open_at, runs, n, r)
+        if full < w:
+            n, open_at = _chunk_runs(_tail_bits(line, full, level), full, open_at, runs, n, r)
+        if open_at >= 0:
+            _put(runs, n, r, open_at, w)
+            n += 1
+    return n, h
+
+
+@_kernel
+def _root(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@_kernel
+def _label(start, end, stride):
+    """Union-find over raster-ordered runs ``[start, end)`` of keys ``row * stride + x``:
+    each run's component's first run index (see :func:`label_runs`)."""
+    n = len(start)
+    parent = np.arange(n)
+    above = 0
+    for b in range(n):
+        # Runs of the row above touching b: ending at or after b's start, starting at
+        # or before b's end (column range widened by one pixel), a consecutive range.
+        low = start[b] - stride
+        while above < b and end[above] < low:
+            above += 1
+        high = end[b] - stride
+        k = above
+        while k < b and start[k] <= high:
+            i = _root(parent, k)
+            j = _root(parent, b)
+            if i < j:
+                parent[j] = i
+            elif j < i:
+                parent[i] = j
+            k += 1
+    for i in range(n):
+        # Parents precede their children, so parent[i] is already a root.
+        parent[i] = parent[parent[i]]
+    return parent
+
+
+@_kernel
+def _measure(root, runs, weight, weight_x, min_area, max_area):
+    """Areas and centroids of the blobs of ``runs`` (n, 3) ``[row, x_start, x_end)``
+    given each run's root and sums of the weight and weight * x; blobs within the
+    area limits, in order of their root."""
+    n = len(root)
+    area = np.zeros(n, np.int64)
+    total = np.zeros(n)
+    sum_x = np.zeros(n)
+    sum_y = np.zeros(n)
+    for i in range(n):
+        r = root[i]
+        area[r] += runs[i, 2] - runs[i, 1]
+        total[r] += weight[i]
+        sum_x[r] += weight_x[i]
+        sum_y[r] += weight[i] * runs[i, 0]
+    count = 0
+    for i in range(n):
+        if root[i] == i and min_area <= area[i] <= max_area:
+            count += 1
+    xy = np.empty((count, 2))
+    kept = np.empty(count, np.int64)
+    m = 0
+    for i in range(n):
+        if root[i] == i and min_area <= area[i] <= max_area:
+            xy[m, 0] = sum_x[i] / total[i]
+            xy[m, 1] = sum_y[i] / total[i]
+            kept[m] = area[i]
+            m += 1
+    return xy, kept
+
+
+@_kernel
+def _keys(runs, stride):
+    """First and past-the-end keys ``row * stride + x`` of runs (n, 3)."""
+    n = len(runs)
+    start = np.empty(n, np.int64)
+    end = np.empty(n, np.int64)
+    for i in range(n):
+        start[i] = runs[i, 0] * stride + runs[i, 1]
+        end[i] = start[i] + runs[i, 2] - runs[i, 1]
+    return start, end
+
+
+@_kernel
+def _image_run_sums(image, runs, threshold):
+    """Per-run sums of the weight ``max(image - threshold, 0)`` and of weight * x."""
+    n = len(runs)
+    weight = np.empty(n)
+    weight_x = np.empty(n)
+    for i in range(n):
+        line = image[runs[i, 0]]
+        total = 0
+        total_x = 0
+        for x in range(runs[i, 1], runs[i, 2]):
+            value = max(np.int64(line[x]) - threshold, 0)
+            total += value
+            total_x += value * x
+        weight[i] = total
+        weight_x[i] = total_x
+    return weight, weight_x
+
+
+@_kernel
+def _binary_run_sums(runs):
+    """Per-run pixel counts and sums of x."""
+    n = len(runs)
+    weight = np.empty(n)
+    weight_x = np.empty(n)
+    for i in range(n):
+        weight[i] = runs[i, 2] - runs[i, 1]
+        weight_x[i] = 0.5 * (runs[i, 1] + runs[i, 2] - 1) * weight[i]
+    return weight, weight_x
+
+
+@_kernel
+def _detect(image, threshold, weighted, min_area, max_area):
+    runs = _scan(image, threshold)
+    if weighted:
+        weight, weight_x = _image_run_sums(image, runs, threshold)
+    else:
+        weight, weight_x = _binary_run_sums(runs)
+    stride = image.shape[1] + 1  # so that runs of adjacent rows never touch end to start
+    start, end = _keys(runs, stride)
+    return _measure(_label(start, end, stride), runs, weight, weight_x, min_area, max_area)
 
 
 def _check_image(image: np.ndarray) -> np.ndarray:
+    """A C-contiguous read-only view (or copy) of ``image``: the kernels are compiled for
+    read-only images only, so writable and read-only frames share one compiled version."""
     image = np.asarray(image)
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(
             f"image must be a (height, width) uint8 array, got shape {image.shape} "
             f"dtype {image.dtype}"
         )
-    return np.ascontiguousarray(image)
+    view = np.ascontiguousarray(image).view()
+    view.flags.writeable = False
+    return view
 
 
 def _check_options(threshold: int, centroid: str) -> int:
@@ -72,55 +337,6 @@ def _check_options(threshold: int, centroid: str) -> int:
     if not 0 <= threshold <= 255:
         raise ValueError(f"threshold must be 0-255, got {threshold}")
     return int(threshold)
-
-
-def _scratch(size: int) -> np.ndarray:
-    """This thread's ``(1, size)`` uint8 scratch line."""
-    cache = getattr(_buffers, "cache", None)
-    if cache is None:
-        cache = _buffers.cache = {}
-    buffer = cache.get(size)
-    if buffer is None:
-        buffer = cache[size] = np.empty((1, size), dtype=np.uint8)
-    return buffer
-
-
-def _bright_keys(image: np.ndarray, threshold: int) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices ``row * w + x`` (int64, ascending) of the pixels > threshold, and
-    the thresholded image as a ``(1, h * w)`` line (valid until this thread's next call)."""
-    line = _scratch(image.size)
-    if threshold >= 255 or image.size == 0:
-        return np.empty(0, dtype=np.int64), line
-    # To-zero keeps every pixel > threshold (so >= 1, non-zero) and zeroes the rest.
-    cv2.threshold(image.reshape(1, -1), threshold, 0, cv2.THRESH_TOZERO, dst=line)
-    points = cv2.findNonZero(line)
-    if points is None:
-        return np.empty(0, dtype=np.int64), line
-    # The (x, y = 0) int32 pairs of a one-row image, read as little-endian int64, are x.
-    if np.little_endian:
-        return points.reshape(-1).view(np.int64), line
-    return points.reshape(-1, 2)[:, 0].astype(np.int64), line
-
-
-def _runs_of_keys(
-    keys: np.ndarray, line: np.ndarray, width: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split ascending flat indices into runs: consecutive indices within one row.
-
-    Returns the index into ``keys`` of each run's first pixel, the run's first
-    flat index and its length.
-    """
-    count = len(keys)
-    is_start = np.empty(count + 1, dtype=bool)
-    is_start[0] = is_start[count] = True
-    np.not_equal(keys[1:] - keys[:-1], 1, out=is_start[1:count])
-    image = line.reshape(-1, width)
-    if len(image) > 1 and np.minimum(image[:-1, -1], image[1:, 0]).any():
-        # Some run would continue from a row's last pixel onto the next row's first.
-        is_start[:count] |= keys % width == 0
-    bounds = np.flatnonzero(is_start)
-    first = bounds[:-1]
-    return first, keys[first], bounds[1:] - first
 
 
 def find_runs(image: np.ndarray, threshold: int) -> np.ndarray:
@@ -139,24 +355,7 @@ def find_runs(image: np.ndarray, threshold: int) -> np.ndarray:
     """
     image = _check_image(image)
     threshold = _check_options(threshold, "binary")
-    keys, line = _bright_keys(image, threshold)
-    if len(keys) == 0:
-        return np.empty((0, 3), dtype=np.int32)
-    _, start, length = _runs_of_keys(keys, line, image.shape[1])
-    row, x = np.divmod(start, image.shape[1])
-    return np.stack((row, x, x + length), axis=1).astype(np.int32)
-
-
-def _roots(parent: np.ndarray) -> np.ndarray:
-    """Roots of a forest given as parent indices, each parent <= its child."""
-    # Pointer jumping; five jumps settle chains of 32 runs (blobs 32 rows tall) unchecked.
-    for _ in range(5):
-        parent = parent[parent]
-    while True:
-        grand = parent[parent]
-        if (grand == parent).all():
-            return grand
-        parent = grand[grand]
+    return _scan(image, threshold).astype(np.int32)
 
 
 def label_runs(start: np.ndarray, length: np.ndarray, stride: int) -> np.ndarray:
@@ -174,92 +373,13 @@ def label_runs(start: np.ndarray, length: np.ndarray, stride: int) -> np.ndarray
 
     Returns
     -------
-    root : (n,) intp
+    root : (n,) int64
         For each run, the index of its component's first run in raster order.
     """
-    n = len(start)
-    end = start + length
-    # The runs of the row above touching run b are those ending at or after its start (last
-    # pixel >= x_start - 1) and starting at or before its end (first pixel <= x_end): a
-    # consecutive range from `first`, which is at most b itself.
-    first = np.searchsorted(end, start - stride)
-    reach = end - stride
-    index = np.arange(n)
-    root = _roots(np.where(start.take(first) <= reach, first, index))
-    if (start.take(np.minimum(first + 1, n - 1)) <= reach).any():
-        root = _merge(root, first, np.searchsorted(start, reach, side="right"))
-    return root
-
-
-def _merge(root: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
-    """Join the trees that a run touching several runs above connects.
-
-    Run b touches runs ``first[b]`` to ``last[b] - 1`` of the row above; ``root``
-    are the roots of the forest that only joined each run to ``first[b]``.
-    """
-    runs = np.flatnonzero(last - first > 1)
-    left = first[runs]
-    links = last[runs] - left - 1  # run b joins (first + j, first + j + 1), j < links
-    if links.max() > 1:
-        left = np.repeat(left, links) + (
-            np.arange(links.sum()) - np.repeat(np.cumsum(links) - links, links)
-        )
-    a, b = root[left], root[left + 1]
-    # Min-label propagation over these links between roots; a label never exceeds its index.
-    label = np.arange(len(root))
-    while True:
-        la, lb = label[a], label[b]
-        if np.array_equal(la, lb):
-            # Each component's label is its smallest root: its first run in raster order.
-            return label[root]
-        low = np.minimum(la, lb)
-        np.minimum.at(label, la, low)
-        np.minimum.at(label, lb, low)
-        label = label[label]
-
-
-def _run_sums(
-    line: np.ndarray, keys: np.ndarray, first: np.ndarray, threshold: int, width: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-run sums of the weight ``value - threshold`` and of weight * key.
-
-    ``first`` indexes each run's first key; a run has fewer than ``width`` pixels.
-    """
-    weight = line.take(keys)
-    weight -= threshold
-    # Packed: sum of weight * (key << 20 | 1), the weight sum below bit 20, needs
-    # width * 255 < 2**20 and the weight * key sums of one run below 2**43.
-    if width * 255 < (1 << _WEIGHT_BITS) and 255.0 * width * line.shape[1] < 2.0**43:
-        packed = keys << _WEIGHT_BITS
-        packed |= 1
-        np.multiply(weight, packed, out=packed)
-        packed = np.add.reduceat(packed, first)
-        return packed & ((1 << _WEIGHT_BITS) - 1), packed >> _WEIGHT_BITS
-    weight = weight.astype(np.float64)
-    return np.add.reduceat(weight, first), np.add.reduceat(weight * keys, first)
-
-
-def _measure(
-    root: np.ndarray,
-    length: np.ndarray,
-    row: np.ndarray,
-    weight: np.ndarray,
-    weight_key: np.ndarray,
-    stride: int,
-    min_area: float,
-    max_area: float,
-) -> POIs:
-    """Blob areas and centroids from per-run sums; ``key = row * stride + x``."""
-    n = len(root)
-    area = np.bincount(root, length, n)
-    # Non-root indices have area 0, so a minimum of 1 drops them.
-    keep = (area >= max(min_area, 1)) & (area <= max_area)
-    total = np.bincount(root, weight, n)[keep]
-    sum_y = np.bincount(root, weight * row, n)[keep]
-    xy = np.empty((len(total), 2))
-    xy[:, 0] = (np.bincount(root, weight_key, n)[keep] - stride * sum_y) / total
-    xy[:, 1] = sum_y / total
-    return POIs(xy, area[keep].astype(np.int64))
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    start = np.ascontiguousarray(start, dtype=np.int64)
+    return _label(start, start + np.ascontiguousarray(length, dtype=np.int64), int(stride))
 
 
 def detect_blobs(
@@ -290,20 +410,10 @@ def detect_blobs(
     """
     image = _check_image(image)
     threshold = _check_options(threshold, centroid)
-    keys, line = _bright_keys(image, threshold)
-    if len(keys) == 0:
-        return POIs.empty()
-    width = image.shape[1]
-    first, start, length = _runs_of_keys(keys, line, width)
-    row = start // width
-    # Labelling needs a stride wider than the image so rows do not touch end to start.
-    root = label_runs(start + row, length, width + 1)
-    if centroid == "weighted":
-        weight, weight_key = _run_sums(line, keys, first, threshold, width)
-    else:
-        weight = length
-        weight_key = (start + 0.5 * (length - 1)) * length
-    return _measure(root, length, row, weight, weight_key, width, min_area_px, max_area_px)
+    xy, area = _detect(
+        image, threshold, centroid == "weighted", float(min_area_px), float(max_area_px)
+    )
+    return POIs(xy, area)
 
 
 def blobs_from_runs(
@@ -349,9 +459,9 @@ def blobs_from_runs(
         raise ValueError(f"runs must be (n, 3) [row, x_start, x_end], got shape {runs.shape}")
     if centroid == "weighted" and image is None and weights is None:
         raise ValueError("the weighted centroid needs the image or per-run weights")
-    runs = runs.astype(np.int64)
+    runs = np.ascontiguousarray(runs, dtype=np.int64)
     if weights is not None:
-        weights = np.asarray(weights, dtype=np.float64)
+        weights = np.ascontiguousarray(weights, dtype=np.float64)
         if weights.shape not in ((len(runs),), (len(runs), 2)):
             raise ValueError(
                 f"weights must be ({len(runs)},) or ({len(runs)}, 2), got shape {weights.shape}"
@@ -366,51 +476,39 @@ def blobs_from_runs(
     start = row * stride + x_start
     if np.any(start[1:] < start[:-1]):
         order = np.argsort(start, kind="stable")
-        start, row, x_start, length = start[order], row[order], x_start[order], length[order]
-        runs = runs[order]
+        start, runs, length = start[order], runs[order], length[order]
         weights = None if weights is None else weights[order]
     if np.any(start[1:] < start[:-1] + length[:-1]):
         raise ValueError("runs overlap")
-    root = label_runs(start, length, stride)
+    root = _label(start, start + length, stride)
     if centroid == "binary":
-        weight = length.astype(np.float64)
-        weight_x = (x_start + 0.5 * (length - 1)) * length
+        weight, weight_x = _binary_run_sums(runs)
     elif image is not None:
-        weight, weight_x = _run_weights_from_image(_check_image(image), runs, threshold)
+        image = _check_image(image)
+        h, w = image.shape
+        if row.max() >= h or x_end.max() > w:
+            raise ValueError(f"runs fall outside the {w}x{h} image")
+        weight, weight_x = _image_run_sums(image, runs, int(threshold))
     elif weights.ndim == 2:
-        weight, weight_x = weights[:, 0], weights[:, 1]
+        weight, weight_x = weights[:, 0].copy(), weights[:, 1].copy()
     else:
-        weight, weight_x = weights, weights * (x_start + 0.5 * (length - 1))
-    weight_key = weight_x + weight * (row * stride)
-    return _measure(root, length, row, weight, weight_key, stride, min_area, max_area)
-
-
-def _run_weights_from_image(
-    image: np.ndarray, runs: np.ndarray, threshold: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-run sums of ``max(image - threshold, 0)`` and of that times x."""
-    h, w = image.shape
-    row, x_start, x_end = runs.T
-    if row.max() >= h or x_end.max() > w:
-        raise ValueError(f"runs fall outside the {w}x{h} image")
-    length = x_end - x_start
-    first = np.cumsum(length) - length
-    run_of_pixel = np.repeat(np.arange(len(runs)), length)
-    x = x_start[run_of_pixel] + (np.arange(int(length.sum())) - first[run_of_pixel])
-    weight = np.maximum(image[row[run_of_pixel], x].astype(np.float64) - threshold, 0.0)
-    return np.add.reduceat(weight, first), np.add.reduceat(weight * x, first)
+        weight, weight_x = weights, weights * (runs[:, 1] + 0.5 * (length - 1))
+    xy, area = _measure(root, runs, weight, weight_x, float(min_area), float(max_area))
+    return POIs(xy, area)
 
 
 class ThresholdDetector(Detector):
     """The original program's detector, with a sub-pixel centroid by default.
 
     Uses ``settings.threshold``, ``settings.area_limits`` (percent of the image
-    area) and ``settings.centroid``.
+    area) and ``settings.centroid``. Construction compiles (or loads from the
+    on-disk cache) the detection kernels, so the first frame is not slow.
     """
 
     def __init__(self, settings: DetectionSettings | None = None) -> None:
         super().__init__(settings)
         _check_options(self.settings.threshold, self.settings.centroid)
+        detect_blobs(np.zeros((1, 1), np.uint8), self.settings.threshold)
 
     def detect(self, image: np.ndarray) -> POIs:
         image = _check_image(image)
