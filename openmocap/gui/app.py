@@ -1,0 +1,99 @@
+"""Starting the application: ``openmocap`` with no arguments runs :func:`run`."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from openmocap.session import Message, Session, synthetic_session
+from openmocap.settings import Settings
+
+GUI_MODE = "labelled"
+"""The reconstruction the window starts with: the original's (labels followed by a 2D tracker
+per camera, what the operator's clicks drive). The parameters panel switches to "tracks"."""
+SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's thread switch interval while the window runs (Python's default: 5 ms)."""
+
+
+def default_settings() -> Settings:
+    """The application's settings: the package's defaults, with the reconstruction mode
+    :data:`GUI_MODE`."""
+    settings = Settings()
+    if hasattr(settings.reconstruction, "mode"):
+        settings.reconstruction.mode = GUI_MODE
+    return settings
+
+
+def default_session() -> tuple[Session, list[Message]]:
+    """The attached V100 cameras if any (with ``calibration.toml`` from the current folder),
+    else the synthetic rig; and what to tell the user about the choice."""
+    notes: list[Message] = []
+    try:
+        from openmocap.cameras.v100 import open_v100_cameras
+
+        cameras = open_v100_cameras()
+    except Exception:  # no driver, no USB backend, no camera: the synthetic rig
+        cameras = []
+    if cameras:
+        from openmocap.calibration.io import load_calibration
+
+        path = Path.cwd() / "calibration.toml"
+        try:
+            calibration = load_calibration(path)
+            session = Session(cameras, calibration, default_settings())
+            session.calibration_source = str(path)
+            return session, [Message("info", f"{len(cameras)} V100 cameras, calibration {path}")]
+        except Exception as err:
+            for camera in cameras:
+                camera.close()
+            notes.append(Message("warning", f"{len(cameras)} V100 cameras found, but no usable "
+                                 f"calibration ({err}): running on the synthetic rig"))
+    session = synthetic_session(settings=default_settings())
+    notes.append(Message("info", "No camera attached: running on the synthetic rig (4 cameras "
+                         "filming the packaged walk, its markers labelled). Pause and click a "
+                         "POI to label it; Ctrl+R records."))
+    return session, notes
+
+
+def _has_display() -> bool:
+    if sys.platform != "linux" or os.environ.get("QT_QPA_PLATFORM"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def create_app(session: Session | None = None, argv: list[str] | None = None):
+    """(QApplication, started MainWindow) on ``session`` (default: :func:`default_session`)."""
+    import pyqtgraph as pg
+    from PySide6 import QtWidgets
+
+    from openmocap.gui.main_window import MainWindow
+
+    # The window's drawing calls back into Python many times a frame, and each call waits for
+    # the capture threads to hand over the interpreter lock: hand it over sooner.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(argv or ["openmocap"])
+    app.setApplicationName("OpenMoCap")
+    app.setOrganizationName("OpenMoCap")
+    pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
+    notes: list[Message] = []
+    if session is None:
+        session, notes = default_session()
+    window = MainWindow(session)
+    window.show()
+    for note in notes:
+        window.show_message(note.level, note.text)
+    window.start()
+    return app, window
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Open the main window; returns the exit status when it closes."""
+    if not _has_display():
+        print("openmocap: no display to open the window on (set DISPLAY, or run a command: "
+              "'openmocap --help')", file=sys.stderr)
+        return 1
+    app, window = create_app(argv=argv)
+    status = app.exec()
+    window.session.close()
+    return int(status)
