@@ -37,9 +37,10 @@ WAND_OFFSETS = (0.0, 180.0, 500.0)
 LFRAME_MARKERS = ("FloorOrigin", "FloorX", "FloorY")
 """Marker names of the L-frame: the corner, the +X marker, the +Y marker."""
 
-WALK_VOLUME = (np.array([-480.0, -1420.0, 250.0]), np.array([830.0, 1830.0, 1750.0]))
-"""Where the wand's centre is waved by default, mm: the packaged walk's floor area, from
-knee to head height (the volume the walking rig films)."""
+WALK_VOLUME = (np.array([-780.0, -1720.0, 120.0]), np.array([1130.0, 2130.0, 1900.0]))
+"""Where the wand's centre is waved by default, mm: the packaged walk's floor area grown by
+300 mm each way, from just above the floor to above head height (the volume the walking rig
+films, and a little beyond, so that the wand reaches the image edges)."""
 
 
 def walking_rig(n_cameras: int = 6, seed: int = 0) -> Calibration:

@@ -1,0 +1,320 @@
+"""``openmocap calibrate``: the rig's calibration from a wand take (SPEC sections 5 and 6).
+
+::
+
+    openmocap calibrate WAND_TAKE [--floor FLOOR_TAKE] [--wand-length 500]
+                        [--marker-diameter 14] [--intrinsics FILE] -o calibration.toml
+    openmocap calibrate TAKE --method de --labels labels.toml -o calibration.toml
+    openmocap calibrate BOARD_TAKE --method chessboard --board 9x6 --square 25 -o intr.toml
+
+The wand method detects the wand in every frame of every camera, calibrates
+all cameras (:mod:`~openmocap.calibration.bundle`) and, with ``--floor``,
+puts the world on the L-frame (:mod:`~openmocap.calibration.floor`). The
+``de`` method is the original program's two-camera differential evolution
+(:mod:`~openmocap.calibration.differential_evolution`) from labelled POIs of
+a still scene. The ``chessboard`` method estimates each camera's intrinsics
+alone, for ``--intrinsics``.
+
+The report (per-camera RMS, samples, image coverage) is printed and saved as
+a PNG beside the output (``calibration.png`` for ``calibration.toml``). Bad
+input raises :class:`~openmocap.errors.InputError` before anything is
+written; the calibration file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from openmocap.errors import InputError
+
+EXIT_OK = 0
+METHODS = ("wand", "de", "chessboard")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``calibrate`` to the command line's subcommands."""
+    from openmocap.calibration.differential_evolution import DEParameters
+    from openmocap.calibration.wand import MIDDLE_FRACTION
+
+    de = DEParameters()
+    p = subparsers.add_parser(
+        "calibrate", help="calibrate the rig from a wand take (SPEC section 6)",
+        description="Calibrate every camera of a take: from a wand waved through the volume "
+        "(default), by the original program's differential evolution from labelled POIs "
+        "(--method de), or each camera's intrinsics from chessboard images (--method "
+        "chessboard).",
+    )
+    p.add_argument("take", type=Path, metavar="WAND_TAKE", help="take folder (SPEC section 1)")
+    p.add_argument("-o", "--output", type=Path, default=Path("calibration.toml"),
+                   help="calibration file to write (default calibration.toml)")
+    p.add_argument("--method", choices=METHODS, default="wand", help="default wand")
+    p.add_argument("--quiet", action="store_true", help="no progress output or report")
+    p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--threshold", type=int, default=None, help="detection threshold 0-255")
+    p.add_argument("--settings", type=Path, default=None, help="settings TOML (its [detection])")
+
+    wand = p.add_argument_group("wand")
+    wand.add_argument("--floor", type=Path, default=None, metavar="FLOOR_TAKE",
+                      help="take of the L-frame on the floor: sets the origin and axes")
+    wand.add_argument("--wand-length", type=float, default=500.0,
+                      help="distance between the wand's end markers, mm (default 500); the "
+                      f"middle marker sits at {MIDDLE_FRACTION:.2f} of it")
+    wand.add_argument("--marker-diameter", type=float, default=14.0,
+                      help="L-frame marker diameter, mm (default 14)")
+    wand.add_argument("--intrinsics", type=Path, default=None,
+                      help="calibration file whose cameras' intrinsics are known and held fixed")
+    wand.add_argument("--focal", type=float, default=None,
+                      help="starting focal length guess, px (default 1.2 x image width)")
+    wand.add_argument("--no-distortion", action="store_true", help="do not estimate k1, k2")
+
+    group = p.add_argument_group("differential evolution (--method de)")
+    group.add_argument("--labels", type=Path, default=None,
+                       help="labels.toml naming the same markers in two cameras")
+    group.add_argument("--average", type=int, default=1,
+                       help="average the first N frames (a still scene) before detecting")
+    group.add_argument("--individuals", type=int, default=de.individuals)
+    group.add_argument("--generations", type=int, default=de.generations)
+    group.add_argument("--mutation", type=float, default=de.mutation, help="F")
+    group.add_argument("--recombination", type=float, default=de.recombination, help="Cr")
+    group.add_argument("--translation-range", type=float, default=de.translation_range)
+    group.add_argument("--max-rotation", type=float, default=de.max_rotation_deg,
+                       help="degrees")
+    group.add_argument("--min-focal", type=float, default=de.min_focal_px, help="px")
+    group.add_argument("--max-focal", type=float, default=de.max_focal_px, help="px")
+    group.add_argument("--seed", type=int, default=0)
+
+    board = p.add_argument_group("chessboard (--method chessboard)")
+    board.add_argument("--board", default="9x6", help="inner corners, COLSxROWS (default 9x6)")
+    board.add_argument("--square", type=float, default=25.0, help="square size, mm")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The ``calibrate`` command; returns the exit status."""
+    output = Path(args.output)
+    if not output.parent.is_dir():
+        raise InputError(output, "output folder does not exist")
+    if args.frames is not None and args.frames < 1:
+        raise InputError("--frames", f"must be at least 1, got {args.frames}")
+    if args.method == "de":
+        calibration, report = _run_de(args)
+    elif args.method == "chessboard":
+        calibration, report = _run_chessboard(args)
+    else:
+        calibration, report = _run_wand(args)
+    from openmocap.calibration.io import save_calibration
+
+    save_calibration(calibration, output)
+    figure = output.with_suffix(".png")
+    report.save_figure(figure)
+    if not args.quiet:
+        print(report.text(), file=sys.stderr)
+        print(f"wrote {output} and {figure}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _detection(args: argparse.Namespace):  # -> DetectionSettings
+    from openmocap.settings import Settings
+
+    settings = Settings.load(args.settings) if args.settings else Settings()
+    if args.threshold is not None:
+        settings.update({"detection": {"threshold": args.threshold}}, "--threshold")
+    return settings.detection
+
+
+def _run_wand(args: argparse.Namespace):
+    from openmocap.calibration.bundle import WandOptions, calibrate_wand
+    from openmocap.calibration.floor import transform
+    from openmocap.calibration.io import load_calibration
+    from openmocap.calibration.wand import check_wand_samples, wand_samples_from_pois
+
+    if not (np.isfinite(args.wand_length) and args.wand_length > 0):
+        raise InputError("--wand-length", f"must be positive, got {args.wand_length}")
+    if not (np.isfinite(args.marker_diameter) and args.marker_diameter > 0):
+        raise InputError("--marker-diameter", f"must be positive, got {args.marker_diameter}")
+    if args.focal is not None and not args.focal > 0:
+        raise InputError("--focal", f"must be positive, got {args.focal}")
+    if args.labels is not None:
+        raise InputError("--labels", "is for --method de")
+    intrinsics = load_calibration(args.intrinsics) if args.intrinsics else None
+    detection = _detection(args)
+    take = _open(args.take)
+    floor_take = _open(args.floor) if args.floor is not None else None  # fail early
+
+    n = take.n_frames if args.frames is None else min(args.frames, take.n_frames)
+    with _Bar(args.quiet, "wand: detect", "frame", total=n * len(take.cameras)) as bar:
+        names, sizes, pois = detect_take_pois(take, detection, frames=args.frames,
+                                              progress=bar.count)
+    samples = wand_samples_from_pois(pois, names, sizes)
+    check_wand_samples(samples, str(args.take))
+    options = WandOptions(wand_length=args.wand_length, initial_focal=args.focal,
+                          intrinsics=intrinsics, distortion=not args.no_distortion)
+    with _Bar(args.quiet, "wand: calibrate", "%", total=100) as bar:
+        calibration, report = calibrate_wand(samples, options, bar.fraction)
+    if floor_take is not None:
+        floor = _floor(floor_take, calibration, args, detection)
+        calibration = transform(calibration, floor.axes, floor.origin)
+        calibration.metadata["floor"] = str(args.floor)
+        report.notes.append(floor.describe())
+    else:
+        report.notes.append("no --floor: +Z is up from the cameras' mean vertical, the origin "
+                            "is the centre of the wand's volume")
+    return calibration, report
+
+
+def _floor(take, calibration, args: argparse.Namespace, detection):  # noqa: ANN001
+    from openmocap.calibration.floor import locate_floor, mean_image, static_blobs
+
+    missing = [n for n in calibration.names if n not in take.cameras]
+    if missing:
+        raise InputError(args.floor, f"has no camera {missing[0]!r} of the wand take")
+    blobs = []
+    for name in calibration.names:
+        mean = mean_image(_frames(take, name, args.frames))
+        if tuple(mean.shape[::-1]) != tuple(calibration.camera(name).size):
+            raise InputError(args.floor, f"camera {name!r} has {mean.shape[1]}x{mean.shape[0]} "
+                             "images, unlike the wand take's")
+        blobs.append(static_blobs(mean, detection))
+    return locate_floor(calibration, blobs, str(args.floor),
+                        marker_diameter=args.marker_diameter)
+
+
+def _run_de(args: argparse.Namespace):
+    from openmocap.calibration.differential_evolution import DEParameters, calibrate_two_cameras
+    from openmocap.calibration.floor import mean_image, static_blobs
+    from openmocap.labels.labels_file import bind_labels, read_labels
+
+    if args.floor is not None:
+        raise InputError("--floor", "needs a metric calibration (--method wand)")
+    if args.labels is None:
+        raise InputError("--labels", "--method de needs labels.toml naming markers in two "
+                         "cameras")
+    if args.average < 1:
+        raise InputError("--average", f"must be at least 1, got {args.average}")
+    labels = read_labels(args.labels)
+    take = _open(args.take)
+    cameras = [name for name in take.cameras if labels.get(name)]
+    if len(cameras) != 2:
+        raise InputError(args.labels, f"differential evolution calibrates two cameras; the "
+                         f"labels name {len(cameras)} of the take's ({', '.join(cameras)})")
+    parameters = DEParameters(
+        individuals=args.individuals, generations=args.generations, mutation=args.mutation,
+        recombination=args.recombination, translation_range=args.translation_range,
+        max_rotation_deg=args.max_rotation, min_focal_px=args.min_focal,
+        max_focal_px=args.max_focal, seed=args.seed,
+    )
+    parameters.check()
+    detection = _detection(args)
+    points, sizes = [], []
+    for name in cameras:
+        mean = mean_image(_frames(take, name, args.average))
+        blobs = static_blobs(mean, detection)
+        bound = bind_labels(labels[name], blobs, max_distance=10.0)
+        points.append({label: blobs[i] for label, i in bound.items()})
+        sizes.append((mean.shape[1], mean.shape[0]))
+    common = [label for label in points[0] if label in points[1]]
+    p1 = np.array([points[0][n] for n in common]).reshape(-1, 2)
+    p2 = np.array([points[1][n] for n in common]).reshape(-1, 2)
+    with _Bar(args.quiet, "differential evolution", "%", total=100) as bar:
+        calibration, report = calibrate_two_cameras(p1, p2, (sizes[0], sizes[1]),
+                                                    (cameras[0], cameras[1]), parameters,
+                                                    bar.fraction)
+    report.notes.append(f"{len(common)} markers labelled in both cameras")
+    return calibration, report
+
+
+def _run_chessboard(args: argparse.Namespace):
+    from openmocap.calibration.chessboard import calibrate_chessboard, parse_board
+
+    board = parse_board(args.board)
+    take = _open(args.take)
+    frames = {name: _frames(take, name, args.frames) for name in take.cameras}
+    with _Bar(args.quiet, "chessboard", "camera", total=len(frames)) as bar:
+        return calibrate_chessboard(frames, board, args.square, progress=bar.step)
+
+
+def _open(path: Path):  # -> Take
+    from openmocap.take import open_take
+
+    return open_take(path)
+
+
+def _frames(take, name: str, limit: int | None) -> Iterator[np.ndarray]:  # noqa: ANN001
+    """The images of one camera of a take, in order, the first ``limit`` of them."""
+    from openmocap.cameras.playback import PlaybackCamera
+
+    camera = PlaybackCamera(take, name, limit)
+    camera.open()
+    try:
+        while (frame := camera.grab()) is not None:
+            yield frame.image
+    finally:
+        camera.close()
+
+
+def detect_take_pois(
+    take,  # noqa: ANN001 - a Take, or its folder
+    settings=None,  # noqa: ANN001 - DetectionSettings
+    *,
+    frames: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[list[str], list[tuple[int, int]], list[list[np.ndarray]]]:
+    """Detect the POIs of every frame of every camera of a take folder.
+
+    Returns the camera names, their image sizes (width, height) and
+    ``pois[c][f]`` ``(n, 2)`` px. ``progress(frames)`` is called after each frame.
+    """
+    from openmocap.tracking.threshold import ThresholdDetector
+
+    if isinstance(take, str | Path):
+        take = _open(Path(take))
+    detector = ThresholdDetector(settings)
+    sizes, pois = [], []
+    for name in take.cameras:
+        per_frame = []
+        size = None
+        for image in _frames(take, name, frames):
+            per_frame.append(detector.detect(image).xy)
+            size = (image.shape[1], image.shape[0])
+            if progress is not None:
+                progress(1)
+        sizes.append(size)
+        pois.append(per_frame)
+    return list(take.cameras), sizes, pois
+
+
+class _Bar:
+    """A tqdm bar on stderr (or nothing with ``quiet``) feeding the progress callbacks."""
+
+    def __init__(self, quiet: bool, what: str, unit: str, total: int | None = None) -> None:
+        self.bar = None
+        if not quiet:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=what, unit=unit, file=sys.stderr, leave=False)
+
+    def __enter__(self) -> _Bar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def count(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def step(self) -> None:
+        self.count(1)
+
+    def fraction(self, done: float) -> bool:
+        """A :data:`~openmocap.calibration.report.Progress` callback; never cancels."""
+        if self.bar is not None:
+            self.bar.n = round(100 * done)
+            self.bar.refresh()
+        return False
