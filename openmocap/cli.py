@@ -13,7 +13,7 @@ from openmocap.errors import InputError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("openmocap.capture_command", "openmocap.calibration.command")
 """Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
 ``func`` (taking the parsed arguments, returning an exit status) as a default."""
 
@@ -77,9 +77,24 @@ def build_parser() -> argparse.ArgumentParser:
                          help="BVH whose joint names the labels must use")
     process.add_argument("--names", type=Path, default=None,
                          help="names file (one per line) the labels must use")
-    process.add_argument("--format", default="trc", help="output format (default trc)")
+    process.add_argument("--format", default="trc",
+                         help="output format: trc (default), c3d, csv, or bvh (needs --skeleton)")
     process.add_argument("--rate", type=float, default=None, help="override the take's rate, Hz")
     process.add_argument("--frames", type=int, default=None, help="process only the first N")
+    process.add_argument("--no-labels", action="store_true",
+                         help="ignore the take's labels.toml (tracks mode: name nothing)")
+    process.add_argument("--mode", choices=["tracks", "labelled"], default=None,
+                         help="tracks: match POIs across cameras and track in 3D (default; "
+                         "labels optional); labelled: the original's per-camera 2D tracking "
+                         "of the labels")
+    process.add_argument("--template", type=Path, default=None,
+                         help="name the markers from a template: a static TRC, one frame of "
+                         "a labelled TRC/C3D, or a BVH skeleton's rest pose")
+    process.add_argument("--template-frame", type=int, default=None,
+                         help="the template's frame (default: the one with most markers)")
+    process.add_argument("--fill-gaps", type=int, default=None, metavar="N",
+                         help="fill gaps of up to N frames (rigid, pattern or spline fill); "
+                         "the filled ones are listed in OUTPUT.filled.csv")
     _settings_arguments(process)
     process.add_argument("--quiet", action="store_true", help="no progress output")
     process.set_defaults(func=_process)
@@ -178,6 +193,10 @@ def _render(args: argparse.Namespace) -> int:
 def _process(args: argparse.Namespace) -> int:
     from openmocap.processing import process_take
 
+    skeleton = _skeleton(args)
+    settings = settings_from_args(args)
+    if args.mode is not None:
+        settings.update({"reconstruction": {"mode": args.mode}}, "--mode")
     progress = None if args.quiet else _progress("process", "frame")
     try:
         result = process_take(
@@ -185,16 +204,23 @@ def _process(args: argparse.Namespace) -> int:
             args.output,
             calibration=args.calibration,
             labels=args.labels,
-            settings=settings_from_args(args),
+            settings=settings,
             fmt=args.format,
             n_frames=args.frames,
             rate=args.rate,
-            allowed_names=_allowed_names(args),
+            allowed_names=_allowed_names(args, skeleton),
             on_frame=progress,
+            skeleton=skeleton,
+            template=args.template,
+            template_frame=args.template_frame,
+            fill_gaps=args.fill_gaps,
+            use_labels=not args.no_labels,
         )
     finally:
         if progress is not None:
             progress.close()
+    for warning in result.warnings:
+        print(f"openmocap: warning: {warning}", file=sys.stderr)
     if not args.quiet:
         summary = result.summary
         print(
@@ -206,11 +232,18 @@ def _process(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _allowed_names(args: argparse.Namespace) -> tuple[list[str], str] | None:
-    if args.skeleton is not None:
-        from openmocap.labels.bvh import read_bvh
+def _skeleton(args: argparse.Namespace):  # -> Skeleton | None
+    if args.skeleton is None:
+        return None
+    from openmocap.labels.bvh import read_bvh
 
-        return read_bvh(args.skeleton).skeleton.names, str(args.skeleton)
+    return read_bvh(args.skeleton).skeleton
+
+
+def _allowed_names(args: argparse.Namespace, skeleton=None) -> tuple[list[str], str] | None:
+    if args.skeleton is not None:
+        skeleton = skeleton if skeleton is not None else _skeleton(args)
+        return skeleton.names, str(args.skeleton)
     if args.names is not None:
         from openmocap.labels.names import read_names
 
@@ -238,12 +271,10 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _gui(args: argparse.Namespace) -> int:
-    print(
-        "openmocap: the desktop application is not built yet; try 'openmocap demo' "
-        "or 'openmocap --help'",
-        file=sys.stderr,
-    )
-    return EXIT_FAILED
+    """The desktop application, on the synthetic rig when no camera is attached."""
+    from openmocap.gui.app import run
+
+    return run()
 
 
 class _progress:

@@ -23,6 +23,8 @@ from openmocap.errors import InputError
 from openmocap.labels.labels_file import Labels, label_names
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
+from openmocap.reconstruction.base import Reconstructor
+from openmocap.reconstruction.tracking import TrackingReconstructor
 from openmocap.settings import Settings
 from openmocap.tracking.base import Tracker2D
 from openmocap.tracking.labelled import LabelTracking
@@ -41,7 +43,19 @@ class Core:
     """Owns the cameras and the chosen algorithms; :meth:`run` captures or processes.
 
     ``cameras`` must match ``calibration`` by name (any order); ``labels``
-    binds names to frame 0's POIs (SPEC section 3).
+    binds names to frame 0's POIs (SPEC section 3). How the markers are found
+    is ``settings.reconstruction.mode``:
+
+    - ``"tracks"`` (the default): every camera only detects; the reconstructor
+      matches POIs across cameras and tracks markers in 3D
+      (:class:`~openmocap.reconstruction.tracking.TrackingReconstructor`).
+      ``labels`` may be empty; a label clicked in one camera names the 3D
+      track its POI belongs to. Names (``names``, and each frame's
+      ``markers.names``) grow as markers appear: labels first, then
+      ``M001``, ``M002``... (a template names them afterwards, see
+      :func:`~openmocap.processing.process_take`).
+    - ``"labelled"``: the original's way, a 2D tracker per camera follows the
+      labels (which must be given) and they are triangulated.
     """
 
     def __init__(
@@ -54,6 +68,7 @@ class Core:
         labels_source: str = "labels",
     ) -> None:
         self.settings = settings or Settings()
+        self.calibration_source = calibration_source
         missing = [c.name for c in cameras if c.name not in calibration.names]
         if missing:
             raise InputError(calibration_source, f"has no camera {missing[0]!r} of the take")
@@ -64,22 +79,31 @@ class Core:
         self.calibration = calibration.subset([c.name for c in cameras])
         self.labels = labels
         self.names = label_names(labels)
-        if not self.names:
-            raise InputError(labels_source, "no labelled POI")
+        if not self.names and not self.tracks_mode:
+            raise InputError(labels_source, "no labelled POI (the labelled mode needs labels)")
         plugins = self.settings.plugins
         self.detector_class = load_class("detector", plugins.detector, "plugins.detector")
         self.tracker_class = load_class("tracker", plugins.tracker, "plugins.tracker")
+        reconstructor = plugins.reconstructor
+        if reconstructor == "auto":
+            reconstructor = "tracks" if self.tracks_mode else "svd"
         self.reconstructor_class = load_class(
-            "reconstructor", plugins.reconstructor, "plugins.reconstructor"
+            "reconstructor", reconstructor, "plugins.reconstructor"
         )
+        self.reconstructor: Reconstructor | None = None
         self.signals = Signals()
         self.capture: CaptureController | None = None
         self.videos: list[VideoController] = []
 
     @property
+    def tracks_mode(self) -> bool:
+        """Whether markers are found by correspondence and 3D tracking (no 2D trackers)."""
+        return self.settings.reconstruction.mode == "tracks"
+
+    @property
     def feedback(self) -> bool:
         """Whether the 3D result corrects the 2D trackers (the tracker must support it)."""
-        return self.settings.tracking.feedback and (
+        return not self.tracks_mode and self.settings.tracking.feedback and (
             self.tracker_class.correct is not Tracker2D.correct
         )
 
@@ -114,24 +138,25 @@ class Core:
         """
         self.signals = Signals()
         settings = self.settings
-        tracking = []
-        for camera in self.cameras:
-            width, height = camera.size
-            tracking.append(LabelTracking(
-                self.tracker_class(settings.tracking, (width, height)),
-                self.names,
-                self.labels.get(camera.name, {}),
-                settings.tracking.gate_px(width, height),
-                1.0 / camera.rate,
-                settings.tracking.merge_ratio if self.feedback else None,
-            ))
+        reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
+        self.reconstructor = reconstructor
+        if self.tracks_mode:
+            tracking = None
+            if isinstance(reconstructor, TrackingReconstructor):
+                width, height = self.cameras[0].size
+                reconstructor.start(
+                    self.rate, settings.tracks, self.names, self.labels,
+                    settings.tracking.gate_px(width, height), self.calibration_source,
+                )
+        else:
+            tracking = [self._label_tracking(camera) for camera in self.cameras]
         feedback = self.feedback
         self.videos = [
             VideoController(camera, self.detector_class(settings.detection), self.signals,
-                            None if feedback else tracks, on_grab)
-            for camera, tracks in zip(self.cameras, tracking, strict=True)
+                            None if feedback or tracking is None else tracks, on_grab)
+            for camera, tracks in zip(self.cameras, tracking or [None] * len(self.cameras),
+                                      strict=True)
         ]
-        reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
         self.capture = CaptureController(
             self.videos, reconstructor, writers, self.signals, on_frame,
             tracking if feedback else None, settings.tracking.feedback_px,
@@ -161,4 +186,18 @@ class Core:
         times = StageTimes()
         for thread in threads:
             times.add(thread.times)
+        if isinstance(reconstructor, TrackingReconstructor):
+            self.names = reconstructor.names
         return RunSummary(self.capture.frames, time.perf_counter() - start, times, self.names)
+
+    def _label_tracking(self, camera: Camera) -> LabelTracking:
+        settings = self.settings
+        width, height = camera.size
+        return LabelTracking(
+            self.tracker_class(settings.tracking, (width, height)),
+            self.names,
+            self.labels.get(camera.name, {}),
+            settings.tracking.gate_px(width, height),
+            1.0 / camera.rate,
+            settings.tracking.merge_ratio if self.feedback else None,
+        )

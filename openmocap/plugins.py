@@ -35,8 +35,16 @@ BUILTINS: dict[str, dict[str, str]] = {
     "detector": {"threshold": "openmocap.tracking.threshold:ThresholdDetector"},
     "tracker": {"alpha-beta": "openmocap.tracking.alpha_beta:AlphaBetaTracker"},
     "calibrator": {},
-    "reconstructor": {"svd": "openmocap.reconstruction.svd:SVDReconstructor"},
-    "writer": {"trc": "openmocap.output.trc:TRCWriter"},
+    "reconstructor": {
+        "svd": "openmocap.reconstruction.svd:SVDReconstructor",
+        "tracks": "openmocap.reconstruction.tracking:TrackingReconstructor",
+    },
+    "writer": {
+        "trc": "openmocap.output.trc:TRCWriter",
+        "c3d": "openmocap.output.c3d:C3DWriter",
+        "csv": "openmocap.output.csv:CSVWriter",
+        "bvh": "openmocap.output.bvh:BVHWriter",
+    },
 }
 
 

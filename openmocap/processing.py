@@ -6,18 +6,24 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from openmocap.calibration.io import load_calibration
 from openmocap.cameras.playback import PlaybackCamera
 from openmocap.core import Core, RunSummary
 from openmocap.errors import InputError
 from openmocap.labels.labels_file import label_names, read_labels
+from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
+from openmocap.skeleton import Skeleton
 from openmocap.take import open_take
+from openmocap.types import Markers3D
 
 
 @dataclass
@@ -26,6 +32,10 @@ class ProcessResult:
     summary: RunSummary
     cameras: int
     decode_seconds: float
+    warnings: list[str] = field(default_factory=list)
+    """Things the user should know that did not stop the processing (printed by the CLI)."""
+    filled: Path | None = None
+    """The sidecar listing the filled gaps (``--fill-gaps``), if any."""
 
     @property
     def camera_frames_per_second(self) -> float:
@@ -36,6 +46,25 @@ def default_output(take_path: str | Path, suffix: str) -> Path:
     """``TAKE.trc`` (or the format's suffix) beside the take folder."""
     take_path = Path(take_path).resolve()
     return take_path.with_name(take_path.name + suffix)
+
+
+def make_writer(
+    fmt: str,
+    output: str | Path,
+    names: list[str],
+    rate: float,
+    units: str,
+    skeleton: Skeleton | None = None,
+) -> MarkerWriter:
+    """The writer of format ``fmt`` (see :mod:`openmocap.plugins`) for ``output``.
+
+    ``skeleton`` goes to writers that take one (BVH output needs it; without
+    it the BVH writer raises :class:`InputError`).
+    """
+    writer_class = load_class("writer", fmt, "--format")
+    if skeleton is not None and "skeleton" in inspect.signature(writer_class).parameters:
+        return writer_class(output, names, rate, units, skeleton=skeleton)
+    return writer_class(output, names, rate, units)
 
 
 def process_take(
@@ -50,13 +79,27 @@ def process_take(
     rate: float | None = None,
     allowed_names: tuple[list[str], str] | None = None,
     on_frame: Callable[[int, int], None] | None = None,
+    skeleton: Skeleton | None = None,
+    template: str | Path | None = None,
+    template_frame: int | None = None,
+    fill_gaps: int | None = None,
+    use_labels: bool = True,
 ) -> ProcessResult:
     """Detect, track and reconstruct a take; write its markers.
 
     ``calibration`` and ``labels`` default to the take's own files;
     ``allowed_names`` is ``(names, source)``: every label must be one of
     ``names`` (a skeleton's joints or a names file). ``on_frame(done, total)``
-    reports progress. Bad input raises :class:`InputError` and leaves no
+    reports progress. ``skeleton`` is for writers that need one (``fmt="bvh"``).
+    ``template`` (``--template``, a TRC/C3D frame -- ``template_frame``, else the
+    fullest -- or a BVH rest pose) names the unlabelled tracks after the take
+    is tracked (:func:`~openmocap.labels.template.label_table`); ``fill_gaps``
+    (``--fill-gaps N``) fills gaps of up to N frames
+    (:mod:`~openmocap.reconstruction.gap_fill`) and lists them in
+    ``OUTPUT.filled.csv``. Either makes processing offline: the take's
+    markers are kept in memory and written at the end. ``use_labels=False``
+    ignores the take's ``labels.toml`` (tracks mode: every marker unlabelled).
+    Bad input raises :class:`InputError` and leaves no
     output file.
     """
     settings = settings or Settings()
@@ -68,27 +111,158 @@ def process_take(
         raise InputError(calibration_path, "calibration file not found (give --calibration)")
     rig = load_calibration(calibration_path)
     labels_path = Path(labels) if labels else take.labels_path
-    if not labels_path.exists():
-        raise InputError(
-            labels_path,
-            "no labels: reconstructing unlabelled markers needs cross-camera correspondence, "
-            "which this version lacks (give --labels)",
-        )
-    clicks = read_labels(labels_path)
+    if labels and not use_labels:
+        raise InputError("--no-labels", "cannot be given with --labels")
+    if (labels_path.exists() and use_labels) or labels:
+        clicks = read_labels(labels_path)
+    elif settings.reconstruction.mode == "tracks":
+        clicks = {}
+    else:
+        raise InputError(labels_path, "no labels: the labelled mode needs them (give --labels, "
+                         "or use reconstruction.mode = \"tracks\")")
     if allowed_names is not None:
         names, source = allowed_names
         unknown = [n for n in label_names(clicks) if n not in names]
         if unknown:
             raise InputError(labels_path, f"label {unknown[0]!r} is not a name in {source}")
+    tracks_mode = settings.reconstruction.mode == "tracks"
+    labeller_template = None
+    if template is not None:
+        if not tracks_mode:
+            raise InputError("--template", "needs reconstruction.mode = \"tracks\"")
+        from openmocap.labels.template import load_template
+
+        labeller_template = load_template(template, template_frame)
+    if fill_gaps is not None and fill_gaps < 1:
+        raise InputError("--fill-gaps", f"must be at least 1 frame, got {fill_gaps}")
     writer_class = load_class("writer", fmt, "--format")
     output = Path(output) if output else default_output(take.path, writer_class.suffix)
     if not output.parent.is_dir():
         raise InputError(output, "output folder does not exist")
     cameras = [PlaybackCamera(take, name, n_frames) for name in take.cameras]
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
-    writer = writer_class(output, core.names, take.rate, rig.units)
+    offline = labeller_template is not None or fill_gaps is not None
     total = len(cameras[0])
     callback = None if on_frame is None else (lambda i, markers, views: on_frame(i + 1, total))
-    summary = core.run([writer], callback)
+    if not offline:
+        writer = make_writer(fmt, output, core.names, take.rate, rig.units, skeleton)
+        summary = core.run([writer], callback)
+        decode = sum(c.decode_seconds for c in cameras)
+        return ProcessResult(output, summary, len(cameras), decode)
+    collector = _Collector(output, core.names, take.rate, rig.units)
+    summary = core.run([collector], callback)
+    names, xyz, residual = collector.table()
+    warnings: list[str] = []
+    if labeller_template is not None:
+        names, xyz, residual = _name_from_template(
+            names, xyz, residual, set(label_names(clicks)),
+            labeller_template, warnings)
+    mask = np.zeros(xyz.shape[:2], bool)
+    gaps = []
+    if fill_gaps is not None:
+        from openmocap.reconstruction.gap_fill import fill_gaps as fill
+
+        filled = fill(xyz, fill_gaps)
+        xyz, mask, gaps = filled.xyz, filled.mask, filled.gaps
+    writer = make_writer(fmt, output, names, take.rate, rig.units, skeleton)
+    # Writers that can flag filled samples themselves (C3D: residual, CSV: a column) are
+    # told which; the sidecar lists them for every format (TRC has no place for them).
+    flags = "filled" in inspect.signature(writer.write).parameters
+    sidecar = None
+    try:
+        n_cams = len(rig)
+        for f in range(len(xyz)):
+            markers = Markers3D(list(names), xyz[f], residual[f],
+                                np.zeros((len(names), n_cams), bool))
+            if flags:
+                writer.write(markers, filled=mask[f])
+            else:
+                writer.write(markers)
+        if fill_gaps is not None:
+            from openmocap.output.atomic import write_atomic
+            from openmocap.reconstruction.gap_fill import gaps_csv
+
+            sidecar = output.with_name(output.name + ".filled.csv")
+            write_atomic(sidecar, gaps_csv(gaps, names).encode())
+        writer.close()
+    except BaseException:
+        writer.abort()
+        if sidecar is not None:
+            sidecar.unlink(missing_ok=True)
+        raise
+    summary.names = list(names)
     decode = sum(c.decode_seconds for c in cameras)
-    return ProcessResult(output, summary, len(cameras), decode)
+    return ProcessResult(output, summary, len(cameras), decode, warnings, sidecar)
+
+
+class _Collector(MarkerWriter):
+    """Keeps every frame in memory (names may grow), for offline steps before writing."""
+
+    def __init__(self, path: str | Path, names: list[str], rate: float, units: str = "mm"
+                 ) -> None:
+        super().__init__(path, names, rate, units)
+        self.frames: list[tuple[int, np.ndarray, np.ndarray]] = []
+
+    def write(self, markers: Markers3D) -> None:
+        if markers.names[: len(self.names)] != self.names:
+            raise ValueError("markers.names differ from the writer's names")
+        self.names = list(markers.names)
+        self.frames.append((len(self.names), markers.xyz.copy(), markers.residual.copy()))
+
+    def close(self) -> None:
+        pass
+
+    def abort(self, keep_partial: bool = False) -> None:
+        self.frames = []
+
+    def table(self) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """(names, (F, n, 3) positions, (F, n) residuals), NaN where missing."""
+        n = len(self.names)
+        xyz = np.full((len(self.frames), n, 3), np.nan)
+        residual = np.full((len(self.frames), n), np.nan)
+        for f, (k, x, r) in enumerate(self.frames):
+            xyz[f, :k], residual[f, :k] = x, r
+        return list(self.names), xyz, residual
+
+
+def _name_from_template(names: list[str], xyz: np.ndarray, residual: np.ndarray,
+                        labelled: set[str], template, warnings: list[str]
+                        ) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Columns renamed from the template (labels from a labels file are kept); columns given
+    the same name (one marker's track before and after an occlusion) become one; unnamed
+    columns are numbered ``M001``... again in order of first appearance."""
+    from openmocap.labels.template import label_table
+
+    seen = np.isfinite(xyz).all(axis=2)
+    free = np.array([n not in labelled for n in names], bool) & (seen.sum(axis=0) >= 10)
+    found = label_table(xyz, template, columns=free)
+    wanted = min(len([n for n in template.names if n not in labelled]), int(free.sum()))
+    if wanted >= 4 and found.placed < max(2, wanted // 2):
+        raise InputError(template.source, (
+            f"its markers do not fit the take's: only {found.placed} of "
+            f"{len(template.names)} names match the distances between the tracked markers "
+            "(a template of another marker set?); no names written"))
+    if found.handedness < 0:
+        warnings.append(f"{template.source}: the names may be mirrored left-right (nearby "
+                        "markers turn the other way than in the template)")
+    missing = len([n for n in template.names if n not in labelled]) - found.placed
+    if missing:
+        warnings.append(f"{template.source}: {missing} of the template's "
+                        f"{len(template.names)} names matched no track")
+    order = [n for n in names if n in labelled]
+    order += [n for n in template.names if n in set(found.names) and n not in labelled]
+    column = {n: i for i, n in enumerate(order)}
+    first = np.where(seen.any(axis=0), np.argmax(seen, axis=0), len(xyz))
+    unnamed = [j for j in np.argsort(first, kind="stable").tolist()
+               if names[j] not in labelled and found.names[j] is None and seen[:, j].any()]
+    out_names = order + [f"M{k + 1:03d}" for k in range(len(unnamed))]
+    out = np.full((len(xyz), len(out_names), 3), np.nan)
+    res = np.full((len(xyz), len(out_names)), np.nan)
+    targets = [(j, column[names[j]] if names[j] in labelled else column[found.names[j]])
+               for j in range(len(names)) if names[j] in labelled or found.names[j] is not None]
+    targets += [(j, len(order) + k) for k, j in enumerate(unnamed)]
+    for j, c in targets:
+        take = seen[:, j] & ~np.isfinite(out[:, c]).all(axis=1)
+        out[take, c] = xyz[take, j]
+        res[take, c] = residual[take, j]
+    return out_names, out, res

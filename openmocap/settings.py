@@ -62,11 +62,81 @@ class TrackingSettings:
         return self.gate_pct / 100.0 * float(width * width + height * height) ** 0.5
 
 
+RECONSTRUCTION_MODES = ("tracks", "labelled")
+
+
 @dataclass
 class ReconstructionSettings:
+    mode: str = "tracks"
+    """``"tracks"``: cross-camera correspondence of every camera's POIs and 3D tracking
+    (no 2D tracker; labels, if any, name the 3D tracks). ``"labelled"``: the original's
+    way, each camera's 2D tracker follows the labelled POIs and those are triangulated."""
     min_cameras: int = 2
     max_residual_px: float = 2.0
-    """A marker whose RMS reprojection error exceeds this is dropped for that frame."""
+    """A marker whose RMS reprojection error exceeds this is dropped for that frame (in
+    ``"tracks"`` mode: a camera farther than this from the marker's projection is not used)."""
+    epipolar_px: float = 1.5
+    """``"tracks"`` mode: two POIs may be one marker when each lies this near the other's
+    epipolar line."""
+    two_camera_px: float = 0.3
+    """``"tracks"`` mode: a marker seen by two cameras only is kept when its RMS reprojection
+    error is at most this (chance two-camera matches, the ghosts, fit worse than true ones;
+    raise it to about twice the calibration's RMS error on a real rig)."""
+
+
+@dataclass
+class TracksSettings:
+    """The 3D tracker of ``reconstruction.mode = "tracks"``; lengths in mm."""
+
+    gate_mm: float = 40.0
+    """How far from its prediction a marker measured in the last frame may be."""
+    coast_gate_mm_s: float = 300.0
+    """How fast the gate of a coasting track widens, mm per second coasted."""
+    max_gate_mm: float = 120.0
+    coast_s: float = 0.5
+    """A track missed for longer than this dies (its name can come back, see ``max_speed_mm_s``)."""
+    hold_s: float = 0.1
+    """A coasting track without rigid partners keeps its velocity this long, then holds."""
+    beta: float = 0.8
+    """Velocity gain of the alpha-beta filter (alpha is 1: the position is the measurement)."""
+    birth_evidence: int = 3
+    """A new track is confirmed once the cameras of its points, less one each frame (at most
+    3 a frame), add up to this: at once for 4 cameras, after 3 frames for 2."""
+    rigid_mm: float = 3.0
+    """Two tracks whose distance varies less than this (standard deviation) are rigid partners."""
+    rigid_frames: int = 25
+    """Frames two tracks must be seen together before they count as rigid."""
+    rigid_tolerance_mm: float = 3.0
+    """A point is not a track's when its distances to the track's rigid partners are off by
+    more than three of their spreads plus this."""
+    max_speed_mm_s: float = 5000.0
+    """How fast a marker may have moved while it was lost (for taking its name back)."""
+    reid_frames: int = 3
+    """A new track takes a lost track's name once it has fitted the lost one's rigid partners
+    this many frames in a row."""
+    forget_s: float = 30.0
+    """How long a lost track's name waits to be taken back."""
+    merge_ratio: float = 1.8
+    """A blob this many times a track's usual area in that camera is two markers merged:
+    not used for that track."""
+
+    def checks(self) -> list[tuple[bool, str]]:
+        positive = ("gate_mm", "coast_gate_mm_s", "max_gate_mm", "coast_s", "rigid_mm",
+                    "max_speed_mm_s", "merge_ratio", "rigid_tolerance_mm")
+        out = [(getattr(self, k) > 0, f"tracks.{k} must be positive, got {getattr(self, k)}")
+               for k in positive]
+        out += [
+            (self.hold_s >= 0 and self.forget_s >= 0,
+             "tracks.hold_s and tracks.forget_s must not be negative"),
+            (0 <= self.beta <= 2, f"tracks.beta must lie in [0, 2], got {self.beta}"),
+            (self.birth_evidence >= 1,
+             f"tracks.birth_evidence must be at least 1, got {self.birth_evidence}"),
+            (self.reid_frames >= 1,
+             f"tracks.reid_frames must be at least 1, got {self.reid_frames}"),
+            (self.rigid_frames >= 2,
+             f"tracks.rigid_frames must be at least 2, got {self.rigid_frames}"),
+        ]
+        return out
 
 
 @dataclass
@@ -76,7 +146,8 @@ class PluginSettings:
 
     detector: str = "threshold"
     tracker: str = "alpha-beta"
-    reconstructor: str = "svd"
+    reconstructor: str = "auto"
+    """``"auto"``: ``"tracks"`` in the tracks mode, ``"svd"`` in the labelled mode."""
     writer: str = "trc"
 
 
@@ -85,6 +156,7 @@ class Settings:
     detection: DetectionSettings = field(default_factory=DetectionSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     reconstruction: ReconstructionSettings = field(default_factory=ReconstructionSettings)
+    tracks: TracksSettings = field(default_factory=TracksSettings)
     plugins: PluginSettings = field(default_factory=PluginSettings)
 
     def to_dict(self) -> dict[str, Any]:
@@ -149,6 +221,14 @@ class Settings:
             (r.min_cameras >= 2, f"reconstruction.min_cameras must be >= 2, got {r.min_cameras}"),
             (r.max_residual_px > 0,
              f"reconstruction.max_residual_px must be positive, got {r.max_residual_px}"),
+            (r.mode in RECONSTRUCTION_MODES,
+             f"reconstruction.mode must be one of {', '.join(RECONSTRUCTION_MODES)}, "
+             f"got {r.mode!r}"),
+            (r.two_camera_px > 0,
+             f"reconstruction.two_camera_px must be positive, got {r.two_camera_px}"),
+            (r.epipolar_px > 0,
+             f"reconstruction.epipolar_px must be positive, got {r.epipolar_px}"),
+            *self.tracks.checks(),
         ]
         for ok, message in checks:
             if not ok:
@@ -162,6 +242,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "detection": {"threshold": 230, "min_area_pct": 0.005, "max_area_pct": 0.4,
                       "centroid": "binary"},
         "tracking": {"alpha": 1.0, "beta": 0.8, "gate_pct": 5.0, "feedback": False},
+        "reconstruction": {"mode": "labelled"},
     },
 }
 

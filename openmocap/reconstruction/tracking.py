@@ -1,0 +1,273 @@
+"""The reconstructor for unlabelled POIs: correspondence, 3D tracking and naming.
+
+:class:`TrackingReconstructor` needs no 2D tracker: each frame it predicts
+its tracks (:mod:`~openmocap.tracking.tracks3d`), finds the frame's 3D
+points from every camera's POIs with those predictions as priors
+(:mod:`~openmocap.reconstruction.correspondence`), assigns the points to
+the tracks and writes one column per track.
+
+Labels meet 3D here: a POI that carries a label (``view.pois.labels``,
+set from a ``labels.toml`` click in one camera at the first frame, or by
+the GUI at any frame) names the track whose point used that POI; the
+other cameras need no click. A clicked POI that no point uses yet (its
+marker is seen by one camera only) is followed in its camera, while
+nothing else comes near it, until a track's point uses it.
+
+A marker-set template names the tracks afterwards (``process --template``,
+:func:`~openmocap.labels.template.label_table`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from openmocap.calibration.camera import Calibration
+from openmocap.errors import InputError
+from openmocap.labels.labels_file import bind_labels
+from openmocap.reconstruction.base import Reconstructor
+from openmocap.reconstruction.correspondence import Correspondence, Points3D
+from openmocap.settings import ReconstructionSettings, TracksSettings
+from openmocap.tracking.tracks3d import TrackFrame, Tracks3D
+from openmocap.types import CameraView, Markers3D
+
+MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+CHECK_FRAMES = 30
+MIN_MATCHED = 0.25
+"""Of the POIs of the first ``CHECK_FRAMES`` frames (when there are at least four a camera),
+at least this fraction must be used by 3D points, else the calibration is refused."""
+FOLLOW_PX = 3.0
+"""A clicked POI that no point uses yet is followed from frame to frame while the nearest POI
+to where it is going (its last step repeated) is within this plus half a step, the next
+nearest is 2.5 times as far and this much farther, and its blob does not grow (merge). It
+may miss ``PENDING_MISSES`` frames in a row (it is looked for where its steps take it). Each
+camera that clicked the label follows its own POI."""
+PENDING_MISSES = 5
+
+
+@dataclass
+class _Pending:
+    """A label clicked on a POI that no 3D point uses yet, followed in its camera."""
+
+    name: str
+    camera: int
+    xy: np.ndarray
+    velocity: np.ndarray
+    frames_left: int
+    area: float
+    missed: int = 0
+
+
+class TrackingReconstructor(Reconstructor):
+    """Reconstructs and tracks markers from POIs alone (``reconstruction.mode = "tracks"``).
+
+    Call :meth:`start` before the first frame (the core does); without it
+    the rate is taken to be 100 Hz and nothing is labelled.
+    """
+
+    name = "tracks"
+
+    def __init__(
+        self, calibration: Calibration, settings: ReconstructionSettings | None = None
+    ) -> None:
+        super().__init__(calibration, settings)
+        s = self.settings
+        self.mm_per_unit = MM_PER_UNIT.get(calibration.units, 1.0)
+        self.correspondence = Correspondence(
+            calibration,
+            epipolar_px=s.epipolar_px,
+            reprojection_px=s.max_residual_px,
+            min_cameras=s.min_cameras,
+            two_camera_px=s.two_camera_px,
+            mm_per_unit=self.mm_per_unit,
+        )
+        self.tracks: Tracks3D | None = None
+        self.parameters = TracksSettings()
+        self.rate: float | None = None
+        self.clicks: dict[str, dict[str, tuple[float, float]]] = {}
+        self.bind_px = 8.0
+        self.pending: list[_Pending] = []
+        self._camera_index = {c.name: i for i, c in enumerate(calibration.cameras)}
+        self._first_time: float | None = None
+        self.frames = 0
+        self.pois_seen = 0
+        self.pois_used = 0
+        """POIs of the first ``CHECK_FRAMES`` frames, and how many a 3D point used."""
+        self.calibration_source = "calibration"
+
+    def start(
+        self,
+        rate: float,
+        parameters: TracksSettings | None = None,
+        names: list[str] | None = None,
+        clicks: dict[str, dict[str, tuple[float, float]]] | None = None,
+        bind_px: float = 8.0,
+        calibration_source: str = "calibration",
+    ) -> None:
+        """Set the frame rate, the tracker's parameters, the label columns (in order), the
+        first frame's clicks (camera -> label -> (x, y) px), how far from a click its POI
+        may be (px), and the calibration's file name (for the error a calibration that
+        does not fit gives)."""
+        self.rate = float(rate)
+        self.calibration_source = calibration_source
+        self.parameters = parameters or TracksSettings()
+        self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit)
+        self.tracks.reserve(list(names or []))
+        self.clicks = dict(clicks or {})
+        self.bind_px = bind_px
+        self.merge_ratio = self.parameters.merge_ratio
+
+    @property
+    def names(self) -> list[str]:
+        return [] if self.tracks is None else list(self.tracks.columns)
+
+    def reconstruct(self, views: list[CameraView]) -> Markers3D:
+        if len(views) != self.correspondence.n_cameras:
+            raise ValueError(f"expected {self.correspondence.n_cameras} views, got {len(views)}")
+        if self.tracks is None:
+            self._start_from(views)
+        tracks = self.tracks
+        assert tracks is not None
+        if self.frames == 0 and self.clicks:
+            self._bind_clicks(views)
+        priors, gates = tracks.predict()
+        points = self.correspondence.find(
+            [v.pois.xy for v in views], [v.pois.area for v in views], priors, gates,
+            tracks.area if tracks.area.shape[0] == len(priors) else None,
+            self.parameters.merge_ratio,
+        )
+        track_ids = tracks.associate(points, points.area)
+        self._apply_labels(views, points, track_ids)
+        frame = tracks.commit(points, track_ids)
+        self.frames += 1
+        if self.frames <= CHECK_FRAMES:
+            self._check_fit(views, points)
+        return self._markers(points, frame)
+
+    def _check_fit(self, views: list[CameraView], points: Points3D) -> None:
+        """Refuse a calibration that does not fit the take: after ``CHECK_FRAMES`` frames
+        with markers in view, too few POIs agree across cameras."""
+        self.pois_seen += sum(len(v.pois) for v in views)
+        self.pois_used += int((points.pois >= 0).sum())
+        if self.frames < CHECK_FRAMES or len(views) < 2:  # one camera matches nothing
+            return
+        per_camera = self.pois_seen / (CHECK_FRAMES * len(views))
+        fraction = self.pois_used / max(self.pois_seen, 1)
+        if per_camera >= 4 and fraction < MIN_MATCHED:
+            raise InputError(self.calibration_source, (
+                f"does not fit the take: only {fraction:.0%} of the POIs of its first "
+                f"{CHECK_FRAMES} frames agree across cameras within "
+                f"{self.correspondence.reprojection_px:g} px (is it another rig's "
+                "calibration?)"))
+
+    def _start_from(self, views: list[CameraView]) -> None:
+        """No :meth:`start`: a take's default rate (SPEC section 1), nothing labelled."""
+        self.start(100.0)
+
+    # --- labels -----------------------------------------------------------------------------
+
+    def _bind_clicks(self, views: list[CameraView]) -> None:
+        for view in views:
+            clicks = self.clicks.get(view.camera)
+            if not clicks:
+                continue
+            bound = bind_labels(clicks, view.pois.xy, self.bind_px)
+            for name, row in bound.items():
+                view.pois.labels[row] = name
+
+    def _apply_labels(self, views: list[CameraView], points: Points3D, track_ids: np.ndarray
+                      ) -> None:
+        """Name tracks from labelled POIs; follow labelled POIs no point uses yet."""
+        tracks = self.tracks
+        assert tracks is not None
+        labelled = [np.flatnonzero(v.pois.labels != "") if len(v.pois) else np.empty(0, int)
+                    for v in views]
+        if not any(len(rows) for rows in labelled) and not self.pending:
+            return
+        names: dict[int, dict[str, int]] = {}
+        for c, rows in enumerate(labelled):
+            if len(rows) == 0:
+                continue
+            users = _users(points.pois[:, c], len(views[c].pois))
+            for row in rows.tolist():
+                name = str(views[c].pois.labels[row])
+                k = users[row]
+                if k >= 0 and track_ids[k] >= 0:
+                    votes = names.setdefault(int(track_ids[k]), {})
+                    votes[name] = votes.get(name, 0) + 1
+                elif not any(p.name == name and p.camera == c for p in self.pending):
+                    self.pending.append(_Pending(name, c, views[c].pois.xy[row].copy(),
+                                                 np.zeros(2), round(self.rate or 100.0),
+                                                 float(views[c].pois.area[row])))
+        self._follow_pending(views, points, track_ids, names)
+        if names:
+            ids = list(names)
+            chosen = [max(votes, key=lambda n: (votes[n], -list(votes).index(n)))
+                      for votes in names.values()]
+            bound = set(chosen)
+            self.pending = [p for p in self.pending if p.name not in bound]
+            tracks.label(np.array(ids), chosen)
+
+    def _follow_pending(self, views: list[CameraView], points: Points3D, track_ids: np.ndarray,
+                        names: dict[int, dict[str, int]]) -> None:
+        keep = []
+        for p in self.pending:
+            p.frames_left -= 1
+            xy = views[p.camera].pois.xy
+            guess = p.xy + p.velocity * (p.missed + 1)
+            step = float(np.hypot(*p.velocity))
+            gate = FOLLOW_PX + 0.5 * step
+            row = -1
+            if len(xy):
+                d = np.linalg.norm(xy - guess, axis=1)
+                order = np.argsort(d)
+                near = d[order[0]]
+                second = d[order[1]] if len(d) > 1 else np.inf
+                row = int(order[0])
+                area = float(views[p.camera].pois.area[row])
+                unique = near <= gate and second > max(2.5 * near, FOLLOW_PX + near)
+                if not unique or area > self.merge_ratio * p.area:
+                    row = -1
+            if row < 0:
+                # Lost, merged or crowded: wait a few frames where it is going, then give up.
+                p.missed += 1
+                if p.missed <= PENDING_MISSES and p.frames_left > 0:
+                    keep.append(p)
+                continue
+            p.velocity = (xy[row] - p.xy) / (p.missed + 1)
+            p.xy = xy[row].copy()
+            p.missed = 0
+            users = _users(points.pois[:, p.camera], len(xy))
+            k = users[row]
+            if k >= 0 and track_ids[k] >= 0:
+                names.setdefault(int(track_ids[k]), {})[p.name] = 1
+                continue
+            if p.frames_left > 0:
+                keep.append(p)
+        self.pending = keep
+
+    # --- output -----------------------------------------------------------------------------
+
+    def _markers(self, points: Points3D, frame: TrackFrame) -> Markers3D:
+        tracks = self.tracks
+        assert tracks is not None
+        n = len(tracks.columns)
+        C = self.correspondence.n_cameras
+        xyz = np.full((n, 3), np.nan)
+        residual = np.full(n, np.nan)
+        cameras = np.zeros((n, C), bool)
+        ok = frame.column >= 0
+        col = frame.column[ok]
+        xyz[col] = points.xyz[ok]
+        residual[col] = points.residual[ok]
+        cameras[col] = points.pois[ok] >= 0
+        return Markers3D(list(tracks.columns), xyz, residual, cameras)
+
+
+def _users(pois_of_camera: np.ndarray, n: int) -> np.ndarray:
+    """(n,) the point using each POI of one camera, -1 for none."""
+    users = np.full(n, -1, np.int64)
+    k = np.flatnonzero(pois_of_camera >= 0)
+    users[pois_of_camera[k]] = k
+    return users

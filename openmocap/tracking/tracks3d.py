@@ -1,0 +1,772 @@
+"""Markers tracked in 3D: each marker is a track with a motion model and an identity.
+
+Every frame, for all tracks at once (arrays over tracks):
+
+- **predict**: a track measured last frame moves on with its velocity
+  (constant velocity, alpha-beta filtered: ``v += beta * residual / dt``);
+  one that is coasting (missed for ``age`` frames) is predicted from its
+  rigid partners when two or more were seen last frame -- tracks whose
+  distance to it stayed within ``rigid_mm`` while both were seen -- by the
+  rigid motion that keeps its offsets from three of them, or the point at
+  its distances from two nearest where their offsets carry it; else it
+  keeps its velocity for ``hold_s`` and then holds still, in a gate that
+  widens with the time it has coasted.
+- **assign**: the frame's 3D points are assigned to the tracks by one gated
+  global assignment minimising ``sum(d^2 / s^2 + 6 ln s)`` (twice the
+  negative log-likelihood of an isotropic Gaussian of spread ``s`` =
+  gate / 3), less a bonus for each rigid partner whose distance the point
+  keeps: a fresh track's tight gate beats a coasting track's wide one for
+  the same point, so a track that lost its marker does not steal a
+  neighbour's. A pair is not allowed when the point breaks a distance to a
+  rigid partner, when its blob in some camera is a merged one (``merge_ratio``
+  times the track's usual area there), or when a track that missed the
+  last frame and has no partner to ask would take a two-camera point.
+  After the assignment, a track whose distances to its matched partners
+  are more often wrong than right is unmatched again.
+- **update** the matched tracks; a track coasting for longer than
+  ``coast_s`` dies.
+- **birth**: a point no track takes starts a tentative track; it is
+  confirmed once its evidence reaches ``birth_evidence``, each frame
+  counting the point's cameras minus one (at most 3): a point seen by four
+  cameras is confirmed at once, a two-camera one after three consistent
+  frames. Tentative tracks that miss a frame die.
+
+Identities: a confirmed track gets an output column. A column is a label
+(from a labelled POI the track's point used, see :meth:`Tracks3D.label`),
+or ``M001``, ``M002``, ... in order of first appearance. When a track dies
+its column is remembered with its rigid partners and its distances to
+them. A new track that keeps those distances for ``reid_frames`` frames in
+a row (or, for a track still coasting, stays in its gate) takes the column
+back -- so a marker that reappears after an occlusion keeps its name -- and
+until that is settled it writes nothing, rather than start a column it
+would leave a few frames later.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from openmocap.reconstruction.correspondence import Points3D
+from openmocap.settings import TracksSettings
+from openmocap.tracking.assignment import gated_assignment
+
+
+@dataclass
+class _Lost:
+    """A dead confirmed track, remembered so that its marker can take its column back."""
+
+    column: int
+    frame: int
+    position: np.ndarray  # (3,) where it was last seen
+    partners: np.ndarray  # (p,) track ids
+    offsets: np.ndarray  # (p, 3) its position minus each partner's, when last seen
+    distance: np.ndarray  # (p,) mean distance to each partner
+    spread: np.ndarray  # (p,) standard deviation of that distance
+    count: np.ndarray  # (p,) frames that distance was measured in
+    area: np.ndarray  # (C,) usual blob area in each camera
+    track: int = -1  # the track's id
+    predicted: np.ndarray | None = None  # (3,) where a coasting track is predicted now
+    gate: float = np.inf  # how far from there, units
+
+
+@dataclass
+class TrackFrame:
+    """What :meth:`Tracks3D.step` returns: per point, the track and column it went to."""
+
+    track: np.ndarray  # (k,) int64 track id, -1 when none took it
+    column: np.ndarray  # (k,) int64 output column, -1 for tentative or no track
+    born: list[int] = field(default_factory=list)  # columns created this frame
+
+
+class Tracks3D:
+    """Tracks of 3D points with identities (see the module docstring).
+
+    Parameters
+    ----------
+    dt : frame period, s.
+    parameters : TracksSettings
+    mm_per_unit : millimetres per unit of the points.
+    """
+
+    def __init__(self, dt: float, parameters: TracksSettings | None = None,
+                 mm_per_unit: float = 1.0) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be a positive frame period in seconds, got {dt}")
+        self.dt = float(dt)
+        self.p = parameters or TracksSettings()
+        self.unit = 1.0 / mm_per_unit  # units per mm
+        self.frame = -1
+        self.columns: list[str] = []
+        """Output column names, in order of creation."""
+        self._owner: list[int] = []  # column -> track id holding it, -1 when none
+        self._reserved: dict[str, int] = {}  # label -> column
+        self._next_id = 0
+        self._next_m = 1
+        self._unnamed: set[int] = set()  # the M001... columns
+        self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
+        self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
+        self.lost: list[_Lost] = []
+        empty3 = np.empty((0, 3))
+        self.id = np.empty(0, np.int64)
+        self.x = empty3
+        self.v = empty3
+        self.age = np.empty(0, np.int64)
+        self.evidence = np.empty(0, np.int64)
+        self.hits = np.empty(0, np.int64)
+        self.confirmed = np.empty(0, bool)
+        self.column = np.empty(0, np.int64)
+        self.since = np.empty(0, np.int64)  # frame each track got its column
+        self.seen_by = np.empty(0, np.int64)  # cameras of its last point
+        self.n_cameras = 0
+        self.area = np.empty((0, 0))  # (T, C) usual blob area in each camera, px (NaN: unknown)
+        self.offset = np.empty((0, 0, 3))  # (T, T, 3) x_i - x_j when i was last seen
+        self.n_pair = np.empty((0, 0))
+        self.sum_d = np.empty((0, 0))
+        self.sum_d2 = np.empty((0, 0))
+        self._predicted = empty3
+        self._gate = np.empty(0)
+
+    # --- names ------------------------------------------------------------------------------
+
+    def reserve(self, names: list[str]) -> None:
+        """Create label columns up front (a labels file's names), in this order."""
+        for name in names:
+            self._column_for(name)
+
+    def _column_for(self, name: str) -> int:
+        if name in self._reserved:
+            return self._reserved[name]
+        self.columns.append(name)
+        self._owner.append(-1)
+        self._reserved[name] = len(self.columns) - 1
+        return len(self.columns) - 1
+
+    def _new_column(self) -> int:
+        while True:
+            name = f"M{self._next_m:03d}"
+            self._next_m += 1
+            if name not in self._reserved:
+                return self._column_for(name)
+
+    def label(self, track_ids: np.ndarray, names: list[str]) -> None:
+        """Give tracks ``track_ids`` the labels ``names`` (their columns from now on).
+
+        A label held by another track moves here; the track's previous
+        unlabelled column is retired.
+        """
+        for tid, name in zip(np.asarray(track_ids).tolist(), names, strict=True):
+            row = np.flatnonzero(self.id == tid)
+            if len(row) == 0:
+                continue
+            row = int(row[0])
+            column = self._column_for(name)
+            holder = self._owner[column]
+            if holder == tid:
+                continue
+            if holder >= 0:
+                other = np.flatnonzero(self.id == holder)
+                if len(other):
+                    self.column[other[0]] = -1
+            self.lost = [lost for lost in self.lost if lost.column != column]
+            self._set_column(row, column)
+            self.confirmed[row] = True
+        # A confirmed track that lost its label to another gets a fresh column.
+        for row in np.flatnonzero(self.confirmed & (self.column < 0)):
+            self._give_column(row)
+
+    def _give_column(self, row: int) -> int:
+        column = self._new_column()
+        self._unnamed.add(column)
+        self._set_column(row, column)
+        return column
+
+    def _set_column(self, row: int, column: int) -> None:
+        old = int(self.column[row])
+        if old >= 0 and self._owner[old] == self.id[row]:
+            self._owner[old] = -1
+        self.column[row] = column
+        self._owner[column] = int(self.id[row])
+        self.since[row] = self.frame
+
+    # --- the frame step --------------------------------------------------------------------
+
+    def predict(self) -> tuple[np.ndarray, np.ndarray]:
+        """((T, 3) predicted positions, units; (T,) gates, mm) for the coming frame
+        (:attr:`area` holds each track's usual blob areas)."""
+        T = len(self.id)
+        if T == 0:
+            self._predicted, self._gate = np.empty((0, 3)), np.empty(0)
+            return self._predicted, self._gate
+        age = self.age + 1  # frames from the last measurement to the coming frame
+        hold = max(1, round(self.p.hold_s / self.dt))
+        moving = np.minimum(age, hold)
+        predicted = self.x + self.v * (self.dt * moving)[:, None]
+        gate = self.p.gate_mm + self.p.coast_gate_mm_s * self.dt * (age - 1)
+        coasting = np.flatnonzero(age > 1)
+        if len(coasting):
+            by_partners = self._partner_prediction(coasting, predicted, age)
+            ok = np.isfinite(by_partners).all(axis=1)
+            predicted[coasting[ok]] = by_partners[ok]
+            gate[coasting[ok]] = self.p.gate_mm
+        self._predicted, self._gate = predicted, np.minimum(gate, self.p.max_gate_mm)
+        return self._predicted, self._gate
+
+    def step(self, points: Points3D, areas: np.ndarray | None = None) -> TrackFrame:
+        """:meth:`associate` then :meth:`commit` (with no labels in between)."""
+        return self.commit(points, self.associate(points, areas))
+
+    def associate(self, points: Points3D, areas: np.ndarray | None = None) -> np.ndarray:
+        """Assign this frame's points to the tracks, update them, bury the dead and start
+        tentative tracks for the points left: (k,) the track id of each point.
+
+        ``areas`` (k, C) are the blob areas of each point's POIs (NaN where a
+        camera is unused): a point whose blob in some camera is more than
+        ``merge_ratio`` times a track's usual one there is a merged blob and
+        cannot be that track's. :meth:`predict` must have been called for
+        this frame (it is, if not).
+        """
+        self.frame += 1
+        if len(self._predicted) != len(self.id):
+            self.predict()
+        K, T = len(points), len(self.id)
+        if areas is None:
+            areas = np.full((K, self.n_cameras or points.pois.shape[1]), np.nan)
+        self._ensure_cameras(points.pois.shape[1])
+        track_of_point = np.full(K, -1, np.int64)
+        rows = cols = np.empty(0, np.intp)
+        if T and K:
+            rows, cols = self._assign(points.xyz, areas, points.n_cameras)
+            rows, cols = self._check_rigid(rows, points.xyz[cols], cols)
+        matched = np.zeros(T, bool)
+        matched[rows] = True
+        self._update(rows, points.xyz[cols], points.n_cameras[cols], areas[cols])
+        track_of_point[cols] = self.id[rows]
+        self._bury(~matched)
+        free = np.setdiff1d(np.arange(K), cols)
+        track_of_point[free] = self._spawn(points.xyz[free], points.n_cameras[free], areas[free])
+        return track_of_point
+
+    def commit(self, points: Points3D, track_of_point: np.ndarray) -> TrackFrame:
+        """Confirm tracks with enough evidence (giving them columns), update the rigid-pair
+        statistics: the frame's :class:`TrackFrame`."""
+        born = self._confirm()
+        self._update_pairs()
+        self._predicted = np.empty((0, 3))
+        column = np.full(len(points), -1, np.int64)
+        rows_of = self._rows(track_of_point)
+        ok = rows_of >= 0
+        column[ok] = self.column[rows_of[ok]]
+        column[ok & ~self.confirmed[np.maximum(rows_of, 0)]] = -1
+        return TrackFrame(track_of_point, column, born)
+
+    def _ensure_cameras(self, n: int) -> None:
+        if self.n_cameras == 0:
+            self.n_cameras = n
+            self.area = np.full((len(self.id), n), np.nan)
+
+    def _rows(self, track_ids: np.ndarray) -> np.ndarray:
+        """Row of each track id in the state arrays, -1 for -1 or a dead track."""
+        out = np.full(len(track_ids), -1, np.int64)
+        if len(self.id) == 0 or len(track_ids) == 0:
+            return out
+        if self._alias:
+            track_ids = np.array([self._resolve(int(t)) for t in np.asarray(track_ids)])
+        order = np.argsort(self.id)
+        pos = np.searchsorted(self.id[order], track_ids)
+        pos = np.minimum(pos, len(order) - 1)
+        hit = self.id[order][pos] == track_ids
+        out[hit] = order[pos[hit]]
+        return out
+
+    def _resolve(self, track_id: int) -> int:
+        for _ in range(len(self._alias)):
+            if track_id not in self._alias:
+                break
+            track_id = self._alias[track_id]
+        return track_id
+
+    def _assign(self, xyz: np.ndarray, areas: np.ndarray, n_cameras: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Gated global assignment of points to tracks: (track rows, point rows)."""
+        predicted, gate = self._predicted, self._gate * self.unit
+        diff = predicted[:, None, :] - xyz[None, :, :]
+        d2 = (diff * diff).sum(axis=2)  # (T, K)
+        inside = d2 <= (gate * gate)[:, None]
+        # A two-camera point (the likeliest to be a ghost) re-finds a track only near its
+        # prediction.
+        base = self.p.gate_mm * self.unit
+        weak = n_cameras <= 2
+        inside[:, weak] &= d2[:, weak] <= base * base
+        with np.errstate(invalid="ignore"):
+            oversized = (areas[None, :, :] > self.p.merge_ratio * self.area[:, None, :])
+        inside &= ~oversized.any(axis=2)
+        t, k = np.nonzero(inside)
+        if len(t) == 0:
+            return t, k
+        consistent, checked = self._partner_votes(t, xyz[k])
+        # With partners to ask, every one must agree; without, a track that missed the last
+        # frame re-finds its marker only from a point of three cameras or more.
+        ok = consistent == checked
+        ok &= (checked > 0) | (self.age[t] == 0) | ~weak[k]
+        t, k, consistent = t[ok], k[ok], consistent[ok]
+        s = gate / 3.0
+        log_s = 6.0 * np.log(s)
+        # Tentative tracks pay more: confirmed ones keep their points first. Each partner
+        # that agrees makes the pair likelier: a chance agreement within a few mm is a few
+        # percent likely, a likelihood ratio of e^4 (8 in these units, twice the NLL).
+        extra = np.where(self.confirmed, 0.0, 3.0)
+        cost = d2[t, k] / (s[t] ** 2) + log_s[t] + extra[t] - 8.0 * consistent
+        miss = 9.0 + log_s + extra + 1e-9
+        return gated_assignment(t, k, cost, miss, len(self.id), len(xyz))
+
+    def _partner_votes(self, t: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For candidate pairs (track ``t``, point ``xyz``): how many of the track's rigid
+        partners seen in the last frame (at their predictions) the point's distances agree
+        with, and how many there were."""
+        rigid, mean, spread = self.rigidity()
+        usable = rigid & ((self.age == 0) & self.confirmed)[None, :]
+        if not usable[t].any():
+            z = np.zeros(len(t), np.int64)
+            return z, z
+        # A partner's prediction over one frame is off by a few mm on a fast limb.
+        allowed = 3.0 * spread + (self.p.rigid_tolerance_mm + 5.0) * self.unit
+        rows = np.unique(t)
+        partner = np.zeros((len(t), len(self.id)), bool)
+        partner[:] = usable[t]
+        del rows
+        dist = np.linalg.norm(xyz[:, None, :] - self._predicted[None, :, :], axis=2)
+        agree = np.abs(dist - mean[t]) <= allowed[t]
+        checked = partner.sum(axis=1)
+        consistent = (partner & agree).sum(axis=1)
+        return consistent, checked
+
+    def rigidity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((T, T) bool rigid partners, (T, T) mean distance, (T, T) its spread), units."""
+        if self._rigidity is None or len(self._rigidity[0]) != len(self.id):
+            self._rigidity = self._rigidity_now()
+        return self._rigidity
+
+    def _rigidity_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = self.n_pair
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.sum_d / n
+            spread = np.sqrt(np.maximum(self.sum_d2 / n - mean * mean, 0.0))
+        rigid = (n >= self.p.rigid_frames) & (spread <= self.p.rigid_mm * self.unit)
+        np.fill_diagonal(rigid, False)
+        return rigid, mean, spread
+
+    def _check_rigid(self, rows: np.ndarray, xyz: np.ndarray, cols: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Undo matches that break the track's distances to its rigid partners.
+
+        With every match of the frame in place, a track whose distances to its
+        matched rigid partners are more often off (by more than three spreads
+        plus ``rigid_tolerance_mm``) than right has taken another marker's
+        point; it is unmatched (the worst first), and the check runs again
+        without it. Each partner's vote weighs the inverse of its tolerance, so
+        a steady partner outweighs a loose one; a tie keeps the match.
+        """
+        if len(rows) < 2:
+            return rows, cols
+        rigid, mean, spread = self.rigidity()
+        sub = np.ix_(rows, rows)
+        rigid, mean, spread = rigid[sub], mean[sub], spread[sub]
+        if not rigid.any():
+            return rows, cols
+        d = np.sqrt(((xyz[:, None, :] - xyz[None, :, :]) ** 2).sum(axis=2))
+        allowed = 3.0 * spread + self.p.rigid_tolerance_mm * self.unit
+        off = np.abs(d - mean) > allowed
+        weight = np.where(rigid, 1.0 / allowed, 0.0)  # a steadier partner says more
+        keep = np.ones(len(rows), bool)
+        for _ in range(len(rows)):
+            w = weight * keep[None, :] * keep[:, None]
+            wrong = (w * off).sum(axis=1)
+            right = (w * ~off).sum(axis=1)
+            bad = wrong > right
+            if not bad.any():
+                break
+            # The worst first: its wrong distances may be what makes others look wrong.
+            worst = np.argmax(np.where(bad, wrong - right, -np.inf))
+            keep[worst] = False
+        return rows[keep], cols[keep]
+
+    def _update(self, rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray,
+                areas: np.ndarray) -> None:
+        if len(rows):
+            usual = self.area[rows]
+            self.area[rows] = np.where(np.isnan(areas), usual,
+                                       np.where(np.isnan(usual), areas, 0.9 * usual + 0.1 * areas))
+            age = self.age[rows] + 1
+            predicted = self._predicted[rows]
+            gap_velocity = (xyz - self.x[rows]) / (self.dt * age)[:, None]
+            filtered = self.v[rows] + (self.p.beta / self.dt) * (xyz - predicted)
+            young = self.hits[rows] == 1
+            v = np.where(((age > 1) | young)[:, None], gap_velocity, filtered)
+            self.x[rows] = xyz
+            self.v[rows] = v
+            self.age[rows] = 0
+            self.seen_by[rows] = n_cameras
+            self.hits[rows] += 1
+            self.evidence[rows] += _evidence(n_cameras)
+        unmatched = np.ones(len(self.id), bool)
+        unmatched[rows] = False
+        self.age[unmatched] += 1
+        # Each measured track's offsets from the others, kept for when it is lost.
+        measured = self.age == 0
+        if measured.any():
+            self.offset[measured] = self.x[measured][:, None, :] - self.x[None, :, :]
+            self.offset[np.ix_(measured, ~measured)] = np.nan
+
+    def _bury(self, unmatched: np.ndarray) -> None:
+        limit = max(1, round(self.p.coast_s / self.dt))
+        dead = unmatched & ((self.age > limit) | ~self.confirmed)
+        for row in np.flatnonzero(dead & self.confirmed & (self.column >= 0)):
+            self._remember(int(row))
+        for row in np.flatnonzero(dead & (self.column >= 0)):
+            self._owner[int(self.column[row])] = -1
+        self._keep(~dead)
+
+    def _remember(self, row: int) -> None:
+        """Keep a dying track's column with its rigid partners, for :meth:`_reacquire`."""
+        record = self._record(row)
+        if len(record.partners):
+            self.lost.append(record)
+
+    def _partners(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows of a track's rigid partners (the steadiest six), their mean distance and its
+        spread (units)."""
+        rigid, mean, spread = (a[row] for a in self.rigidity())
+        rows = np.flatnonzero(rigid)
+        order = np.argsort(spread[rows])[:6]
+        rows = rows[order]
+        return rows, mean[rows], spread[rows]
+
+    def _partner_prediction(self, rows: np.ndarray, predicted: np.ndarray, age: np.ndarray
+                            ) -> np.ndarray:
+        """(len(rows), 3): where rigid partners say each coasting track is in the coming frame
+        (NaN where they cannot say).
+
+        The partners are those measured in the last frame, at their own
+        predictions (``predicted``, constant velocity over one frame). Three or
+        more give a rigid fit of the offsets the track had from them when last
+        seen; two give the point, at its distances from both, nearest where
+        their offsets carry it.
+        """
+        out = np.full((len(rows), 3), np.nan)
+        tolerance = self.p.gate_mm * self.unit
+        for i, row in enumerate(rows.tolist()):
+            partners, distance, _ = self._partners(row)
+            offsets = self.offset[row, partners]
+            ok = np.isfinite(offsets).all(axis=1) & (age[partners] == 1) & \
+                self.confirmed[partners]
+            if ok.sum() >= 3:
+                out[i] = _carry(predicted[partners[ok]], offsets[ok], tolerance)
+            if ok.sum() == 2 or (ok.sum() >= 3 and not np.isfinite(out[i]).all()):
+                a, b = np.flatnonzero(ok)[:2]
+                guess = 0.5 * (predicted[partners[a]] + offsets[a]
+                               + predicted[partners[b]] + offsets[b])
+                out[i] = _two_spheres(predicted[partners[a]], predicted[partners[b]],
+                                      distance[a], distance[b], guess)
+        return out
+
+    def _keep(self, keep: np.ndarray) -> None:
+        if keep.all():
+            return
+        self._rigidity = None
+        for name in ("id", "x", "v", "age", "evidence", "confirmed", "column", "hits",
+                     "area", "since", "seen_by", "_predicted", "_gate"):
+            value = getattr(self, name)
+            if len(value) == len(keep):
+                setattr(self, name, value[keep])
+        self.offset = self.offset[keep][:, keep]
+        self.n_pair = self.n_pair[keep][:, keep]
+        self.sum_d = self.sum_d[keep][:, keep]
+        self.sum_d2 = self.sum_d2[keep][:, keep]
+
+    def _spawn(self, xyz: np.ndarray, n_cameras: np.ndarray, areas: np.ndarray) -> np.ndarray:
+        k = len(xyz)
+        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+        self._next_id += k
+        if k == 0:
+            return ids
+        T = len(self.id)
+        self.id = np.concatenate([self.id, ids])
+        self.x = np.concatenate([self.x, xyz])
+        self.v = np.concatenate([self.v, np.zeros((k, 3))])
+        self.age = np.concatenate([self.age, np.zeros(k, np.int64)])
+        self.hits = np.concatenate([self.hits, np.ones(k, np.int64)])
+        self.evidence = np.concatenate([self.evidence, _evidence(n_cameras)])
+        self.confirmed = np.concatenate([self.confirmed, np.zeros(k, bool)])
+        self.column = np.concatenate([self.column, np.full(k, -1, np.int64)])
+        self.since = np.concatenate([self.since, np.full(k, self.frame, np.int64)])
+        self.seen_by = np.concatenate([self.seen_by, np.asarray(n_cameras, np.int64)])
+        if len(self._predicted) == T:  # keep this frame's predictions in step with the rows
+            self._predicted = np.concatenate([self._predicted, xyz])
+            self._gate = np.concatenate([self._gate, np.full(k, self.p.gate_mm)])
+        self.area = np.concatenate([self.area, areas])
+        n = T + k
+        self._rigidity = None
+        offset = np.full((n, n, 3), np.nan)
+        offset[:T, :T] = self.offset
+        new = slice(T, n)
+        measured = np.concatenate([self.age[:T] == 0, np.ones(k, bool)])
+        offset[new, measured] = xyz[:, None, :] - self.x[None, measured, :]
+        offset[:T][:, new][measured[:T]] = (self.x[:T][measured[:T]][:, None, :]
+                                             - xyz[None, :, :])
+        self.offset = offset
+        for name in ("n_pair", "sum_d", "sum_d2"):
+            grown = np.zeros((n, n))
+            grown[:T, :T] = getattr(self, name)
+            setattr(self, name, grown)
+        return ids
+
+    def _confirm(self) -> list[int]:
+        """Confirm tentative tracks with enough evidence; let new tracks continue lost ones;
+        give the others columns. Returns the columns created."""
+        ready = self.evidence >= self.p.birth_evidence
+        self.confirmed |= ready
+        # New tracks, and tracks that got an unlabelled column lately (for twice coast_s),
+        # may turn out to continue a lost track: look again every frame while they are young.
+        young = self.frame - self.since <= max(1, round(2 * self.p.coast_s / self.dt))
+        unnamed = np.array([c < 0 or c in self._unnamed for c in self.column.tolist()], bool)
+        candidates = np.flatnonzero(self.confirmed & (self.age == 0) & unnamed
+                                    & ((self.column < 0) | young))
+        replaced = self._reacquire(candidates) if len(candidates) else []
+        # A new track that looks like a lost one waits (unwritten) until that is settled,
+        # rather than starting a column it would leave a few frames later.
+        waiting = {tid for tid, _ in self._streak}
+        born = [self._give_column(row) for row in np.flatnonzero(
+            self.confirmed & (self.column < 0)).tolist() if int(self.id[row]) not in waiting]
+        if replaced:
+            self._keep(~np.isin(self.id, replaced))
+        return born
+
+    def _reacquire(self, rows: np.ndarray) -> list[int]:
+        """Give new tracks ``rows`` the column of a lost or coasting track they continue.
+
+        A candidate is a dead track remembered in :attr:`lost`, or a confirmed
+        track coasting now. A new track continues it when its distance to
+        each of the candidate's rigid partners measured now is what it was,
+        within three spreads plus
+        ``rigid_tolerance_mm``; it lies inside a coasting candidate's gate, or
+        no farther from where a dead one was last seen than ``max_speed_mm_s``
+        allows; none of its blobs is a merged one (``merge_ratio`` times the
+        candidate's usual area); and, with a single partner to check, its
+        point was seen by three cameras or more or lies within ``gate_mm`` of
+        the prediction of a candidate coasting for no longer than ``hold_s``
+        (with no partner, only the latter will do). Ties are broken by one
+        assignment over all new tracks and candidates, and a continuation is
+        made once the same pair has won ``reid_frames`` frames in a row.
+        Returns the ids of the coasting tracks continued (to be removed).
+        """
+        self.lost = [lost for lost in self.lost
+                     if (self.frame - lost.frame) * self.dt <= self.p.forget_s
+                     and self._owner[lost.column] < 0]
+        if len(rows) == 0:
+            return []
+        coasting = np.flatnonzero(self.confirmed & (self.age >= 2) & (self.column >= 0))
+        records = list(self.lost)
+        if len(coasting) and len(self._predicted) == len(self.id):
+            # Only coasting tracks some new track is near are worth a closer look.
+            gap = np.linalg.norm(self._predicted[coasting][:, None, :]
+                                 - self.x[rows][None, :, :], axis=2)
+            coasting = coasting[(gap <= (self._gate[coasting] * self.unit)[:, None]).any(axis=1)]
+            for r in coasting.tolist():
+                record = self._record(r)
+                record.predicted = self._predicted[r]
+                record.gate = float(self._gate[r]) * self.unit
+                records.append(record)
+        if not records:
+            return []
+        tol = self.p.rigid_tolerance_mm * self.unit
+        # Partners seen now are where they were measured; missed for a frame or two, where
+        # they are predicted to be.
+        where_now = self.x.copy()
+        recent = (self.age > 0) & (self.age <= 2)
+        if len(self._predicted) == len(self.id):
+            where_now[recent] = self._predicted[recent]
+        else:
+            recent[:] = False
+        base = self.p.gate_mm * self.unit
+        hold = max(1, round(self.p.hold_s / self.dt))
+        candidates = []
+        for j, record in enumerate(records):
+            partner_rows = self._rows(record.partners)
+            ok = partner_rows >= 0
+            ok[ok] &= (((self.age[partner_rows[ok]] == 0) | recent[partner_rows[ok]])
+                       & self.confirmed[partner_rows[ok]])
+            n_partners = int(ok.sum())
+            if record.predicted is not None:  # coasting: near its prediction
+                gap = np.linalg.norm(self.x[rows] - record.predicted, axis=1)
+                near = gap <= record.gate
+                # Without partners only a fresh prediction (still moving on) is worth trusting.
+                close = (gap <= base) & (self.frame - record.frame <= hold)
+            else:
+                if n_partners == 0:
+                    continue
+                reach = (self.p.max_speed_mm_s * self.dt * (self.frame - record.frame)
+                         + self.p.gate_mm) * self.unit
+                near = np.linalg.norm(self.x[rows] - record.position, axis=1) <= reach
+                close = np.zeros(len(rows), bool)
+            with np.errstate(invalid="ignore"):
+                merged = (self.area[rows] > self.p.merge_ratio * record.area[None, :]).any(axis=1)
+            fits = near & ~merged
+            score = np.zeros(len(rows))
+            if n_partners:
+                dist = np.linalg.norm(self.x[rows][:, None, :]
+                                      - where_now[partner_rows[ok]][None], axis=2)
+                allowed = 3.0 * record.spread[ok] + tol
+                deviation = np.abs(dist - record.distance[ok][None, :]) / allowed[None, :]
+                fits &= (deviation <= 1.0).all(axis=1)
+                score = deviation.mean(axis=1)
+            if n_partners < 2:
+                # One distance is a sphere, none says nothing: the point must not be a ghost,
+                # or must stay where the coasting track is going.
+                fits &= (self.seen_by[rows] >= 3) | close if n_partners else close
+            for i in np.flatnonzero(fits):
+                candidates.append((int(i), j, float(score[i])))
+        if not candidates:
+            self._streak = {}
+            return []
+        cand = np.array(candidates)
+        r, c = gated_assignment(cand[:, 0].astype(int), cand[:, 1].astype(int), cand[:, 2],
+                                np.inf, len(rows), len(records))
+        # A continuation must hold for reid_frames frames in a row: a marker passing by
+        # where a lost one should be fits once, by chance; the lost one keeps fitting.
+        streak = {}
+        for i, j in zip(r.tolist(), c.tolist(), strict=True):
+            key = (int(self.id[rows[i]]), records[j].column)
+            streak[key] = self._streak.get(key, 0) + 1
+        self._streak = streak
+        keep = [n >= self.p.reid_frames for n in (
+            streak[(int(self.id[rows[i]]), records[j].column)]
+            for i, j in zip(r.tolist(), c.tolist(), strict=True))]
+        r, c = r[np.array(keep, bool)], c[np.array(keep, bool)]
+        replaced = []
+        for i, j in zip(r.tolist(), c.tolist(), strict=True):
+            row, record = int(rows[i]), records[j]
+            old = self._owner[record.column]
+            if old >= 0:
+                replaced.append(old)
+            self._set_column(row, record.column)
+            self._restore_pairs(row, record)
+            # Records that name the old track as a partner now mean the new one.
+            self._alias[record.track] = int(self.id[row])
+        taken = {records[j].column for j in c.tolist()}
+        self.lost = [lost for lost in self.lost if lost.column not in taken]
+        return replaced
+
+    def _record(self, row: int) -> _Lost:
+        """A track's column, last position and rigid partners, as :attr:`lost` keeps them."""
+        partners, distance, spread = self._partners(row)
+        return _Lost(int(self.column[row]), self.frame - int(self.age[row]), self.x[row].copy(),
+                     self.id[partners], self.offset[row, partners], distance, spread,
+                     self.n_pair[row, partners].copy(), self.area[row].copy(),
+                     int(self.id[row]))
+
+    def _restore_pairs(self, row: int, record: _Lost) -> None:
+        """Carry a continued track's partner statistics over to the track continuing it."""
+        self._rigidity = None
+        partner_rows = self._rows(record.partners)
+        ok = partner_rows >= 0
+        n = record.count[ok]
+        mean, spread = record.distance[ok], record.spread[ok]
+        for name, value in (("n_pair", n), ("sum_d", n * mean),
+                            ("sum_d2", n * (mean * mean + spread * spread))):
+            matrix = getattr(self, name)
+            matrix[row, partner_rows[ok]] = value
+            matrix[partner_rows[ok], row] = value
+
+    def _update_pairs(self) -> None:
+        """Accumulate the distance of every pair of confirmed tracks seen this frame."""
+        seen = np.flatnonzero((self.age == 0) & self.confirmed)
+        if len(seen) < 2:
+            return
+        x = self.x[seen]
+        d = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=2))
+        ix = np.ix_(seen, seen)
+        self._rigidity = None
+        self.n_pair[ix] += 1.0
+        self.sum_d[ix] += d
+        self.sum_d2[ix] += d * d
+
+    # --- output -----------------------------------------------------------------------------
+
+    def positions(self, points: Points3D, frame: TrackFrame) -> np.ndarray:
+        """(n_columns,) row of ``points`` in each output column this frame, -1 when none."""
+        out = np.full(len(self.columns), -1, np.int64)
+        ok = frame.column >= 0
+        out[frame.column[ok]] = np.flatnonzero(ok)
+        return out
+
+
+def _evidence(n_cameras: np.ndarray) -> np.ndarray:
+    return np.minimum(np.asarray(n_cameras, np.int64) - 1, 3)
+
+
+def _carry(partners_now: np.ndarray, offsets: np.ndarray, tolerance: float) -> np.ndarray:
+    """Where a point is, from partners' positions now ``(p, 3)`` and its offsets from them
+    when it was last seen ``(p, 3)``; NaN when the partners disagree by more than
+    ``tolerance``.
+
+    Three partners or more (not nearly collinear) give a rigid fit, refitted
+    without the worst partner while one misses by more than ``tolerance``;
+    fewer, the mean of the carried offsets.
+    """
+    keep = np.ones(len(partners_now), bool)
+    while keep.sum() >= 3:
+        now, off = partners_now[keep], offsets[keep]
+        spread = np.linalg.svd(off - off.mean(axis=0), compute_uv=False)
+        if spread[1] <= 0.2 * spread[0]:
+            break
+        where, miss = _rigid_carry(now, off)
+        if miss.max() <= tolerance:
+            return where
+        keep[np.flatnonzero(keep)[np.argmax(miss)]] = False
+    estimates = partners_now[keep] + offsets[keep]
+    if np.ptp(estimates, axis=0).max() > tolerance:
+        return np.full(3, np.nan)
+    return estimates.mean(axis=0)
+
+
+def _two_spheres(a: np.ndarray, b: np.ndarray, ra: float, rb: float, guess: np.ndarray
+                 ) -> np.ndarray:
+    """The point at distance ``ra`` from ``a`` and ``rb`` from ``b`` (a circle) nearest
+    ``guess`` (3,); NaN when the spheres do not meet."""
+    axis = b - a
+    length = float(np.linalg.norm(axis))
+    if length < 1e-9:
+        return np.full(3, np.nan)
+    axis /= length
+    along = (length * length + ra * ra - rb * rb) / (2.0 * length)
+    radius2 = ra * ra - along * along
+    if radius2 < 0:
+        return np.full(3, np.nan)
+    centre = a + along * axis
+    out = guess - centre
+    out -= (out @ axis) * axis
+    norm = float(np.linalg.norm(out))
+    if norm < 1e-9:
+        return np.full(3, np.nan)
+    return centre + out * (np.sqrt(radius2) / norm)
+
+
+def _rigid_carry(partners_now: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The point that keeps its offsets from 3+ partners under the best rigid motion, and how
+    far each partner is from where that motion puts it.
+
+    When the point was last seen at ``p``, partner ``j`` was at ``p - offsets[j]``;
+    the rotation and translation taking those to ``partners_now`` take ``p`` to the answer.
+    """
+    then = -offsets  # partners relative to the point, then (the point at the origin)
+    mean_then = then.mean(axis=0)
+    mean_now = partners_now.mean(axis=0)
+    H = (then - mean_then).T @ (partners_now - mean_now)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    moved = (then - mean_then) @ R.T + mean_now
+    return mean_now - R @ mean_then, np.linalg.norm(moved - partners_now, axis=1)

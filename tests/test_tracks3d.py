@@ -1,0 +1,167 @@
+"""The 3D tracker: births, coasting, global gated assignment, identities kept and taken back."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from openmocap.reconstruction.correspondence import Points3D
+from openmocap.settings import TracksSettings
+from openmocap.tracking.assignment import gated_assignment
+from openmocap.tracking.tracks3d import Tracks3D
+
+DT = 0.01
+
+
+def points(xyz: np.ndarray, cameras: int | np.ndarray = 4) -> Points3D:
+    """Points seen by ``cameras`` of 4 cameras each."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    n = np.broadcast_to(np.asarray(cameras), (len(xyz),))
+    pois = np.full((len(xyz), 4), -1, np.int64)
+    for k, count in enumerate(n.tolist()):
+        pois[k, :count] = k
+    return Points3D(xyz, np.zeros(len(xyz)), pois, np.full(len(xyz), -1, np.int64))
+
+
+def step(tracks: Tracks3D, xyz: np.ndarray, cameras: int | np.ndarray = 4) -> dict[str, int]:
+    """One frame; returns column name -> row of ``xyz`` written there."""
+    tracks.predict()
+    p = points(xyz, cameras)
+    frame = tracks.step(p)
+    return {tracks.columns[c]: k for k, c in enumerate(frame.column.tolist()) if c >= 0}
+
+
+def segment(n_frames: int, start: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """(n_frames, 3) positions moving at ``velocity`` mm/s."""
+    return start + velocity * DT * np.arange(n_frames)[:, None]
+
+
+def test_gated_assignment_is_global() -> None:
+    # Row 0 is nearest column 0, but taking it would leave row 1 with nothing.
+    rows, cols = gated_assignment([0, 0, 1], [0, 1, 0], [1.0, 2.0, 1.5], 10.0, 2, 2)
+    assert sorted(zip(rows.tolist(), cols.tolist(), strict=True)) == [(0, 1), (1, 0)]
+    # A pair costlier than leaving the row unmatched is never taken.
+    rows, _ = gated_assignment([0], [0], [5.0], 4.0, 1, 1)
+    assert len(rows) == 0
+
+
+def test_birth_needs_evidence_by_cameras() -> None:
+    tracks = Tracks3D(DT)
+    a, b = np.array([0.0, 0, 1000]), np.array([500.0, 0, 1000])
+    seen = step(tracks, [a, b], cameras=[4, 2])
+    assert list(seen) == ["M001"]  # four cameras: at once; two cameras: not yet
+    assert step(tracks, [a, b], cameras=[4, 2]) == {"M001": 0}
+    assert step(tracks, [a, b], cameras=[4, 2]) == {"M001": 0, "M002": 1}  # third frame
+
+
+def test_a_two_camera_flicker_never_becomes_a_marker() -> None:
+    tracks = Tracks3D(DT)
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # a chance match somewhere new every frame
+        step(tracks, rng.uniform(-2000, 2000, (1, 3)), cameras=2)
+    assert tracks.columns == []
+
+
+def test_crossing_markers_keep_their_identities() -> None:
+    tracks = Tracks3D(DT)
+    a = segment(60, np.array([-300.0, 0, 1000]), np.array([1000.0, 0, 0]))
+    b = segment(60, np.array([300.0, 12, 1000]), np.array([-1000.0, 0, 0]))  # 12 mm apart
+    for f in range(60):
+        seen = step(tracks, [a[f], b[f]])
+    assert seen == {"M001": 0, "M002": 1}
+
+
+def test_coasting_through_a_short_occlusion_keeps_the_name() -> None:
+    # Alone (no partners): predicted at constant velocity, then held, in a widening gate.
+    tracks = Tracks3D(DT)
+    path = segment(100, np.array([0.0, 0, 1000]), np.array([250.0, 100, 0]))
+    other = np.array([-800.0, 0, 900])
+    for f in range(100):
+        hidden = 30 <= f < 70  # 0.4 s
+        seen = step(tracks, [other] if hidden else [other, path[f]])
+    assert seen == {"M001": 0, "M002": 1} and len(tracks.columns) == 2
+
+
+def test_partners_carry_a_hidden_marker_through_an_occlusion() -> None:
+    # On a moving, turning segment: its partners say where it is all the while.
+    tracks = Tracks3D(DT)
+    body = rigid_body(160, seed=2)
+    for f in range(160):
+        hidden = 80 <= f < 125  # 0.45 s
+        seen = step(tracks, body[f, :4] if hidden else body[f])
+        if 80 <= f < 125:
+            row = tracks._rows(np.array([tracks._owner[4]]))[0]
+            assert np.linalg.norm(tracks.predict()[0][row] - body[f + 1, 4]) < 10.0
+    assert seen == {"M001": 0, "M002": 1, "M003": 2, "M004": 3, "M005": 4}
+
+
+def test_a_track_dies_after_coasting_too_long() -> None:
+    settings = TracksSettings()
+    tracks = Tracks3D(DT, settings)
+    step(tracks, [[0.0, 0, 1000]])
+    for _ in range(round(settings.coast_s / DT) + 2):
+        step(tracks, np.empty((0, 3)))
+    assert len(tracks.id) == 0
+    assert step(tracks, [[0.0, 0, 1000]]) == {"M002": 0}  # no partners: a new marker
+
+
+def rigid_body(n_frames: int, seed: int = 0) -> np.ndarray:
+    """(n_frames, 5, 3): five markers on one rigid segment that moves and turns."""
+    rng = np.random.default_rng(seed)
+    local = rng.uniform(-120, 120, (5, 3))
+    out = np.empty((n_frames, 5, 3))
+    for f in range(n_frames):
+        angle = 0.8 * np.sin(2 * np.pi * 0.7 * f * DT)
+        c, s = np.cos(angle), np.sin(angle)
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        out[f] = local @ R.T + np.array([600.0 * f * DT, 0, 1000])
+    return out
+
+
+def test_a_marker_back_after_a_long_occlusion_takes_its_name_back() -> None:
+    tracks = Tracks3D(DT)
+    body = rigid_body(200)
+    for f in range(200):
+        hidden = 60 <= f < 150  # 0.9 s: the track dies, its name waits
+        rows = [0, 1, 2, 3] if hidden else [0, 1, 2, 3, 4]
+        seen = step(tracks, body[f, rows])
+    assert seen == {"M001": 0, "M002": 1, "M003": 2, "M004": 3, "M005": 4}
+    assert len(tracks.columns) == 5  # no column for the few frames it took to be sure
+
+
+def test_a_lost_marker_does_not_take_a_neighbours_point() -> None:
+    # Marker 4 is hidden; marker 5 (not on the segment) appears where 4 would be predicted.
+    tracks = Tracks3D(DT)
+    body = rigid_body(120, seed=1)
+    for f in range(120):
+        if f < 60:
+            seen = step(tracks, body[f])
+        else:
+            intruder = body[f, 4] + np.array([18.0, -10.0, 8.0])  # 22 mm off marker 4
+            seen = step(tracks, np.vstack([body[f, :4], intruder]))
+    assert "M005" not in seen  # its partners say the intruder is not marker 4
+
+
+def test_a_merged_blob_is_not_taken_for_the_marker() -> None:
+    tracks = Tracks3D(DT)
+    p = np.array([[0.0, 0, 1000]])
+    usual = np.array([[10.0, 11.0, 9.0, 10.0]])
+    for _ in range(5):
+        tracks.predict()
+        frame = tracks.step(points(p), usual)
+    assert frame.column.tolist() == [0]
+    tracks.predict()
+    frame = tracks.step(points(p), usual * np.array([[1.0, 2.5, 1.0, 1.0]]))
+    assert frame.column.tolist() != [0]
+
+
+def test_labels_name_tracks_and_columns_are_reserved() -> None:
+    tracks = Tracks3D(DT)
+    tracks.reserve(["Head", "Wrist"])
+    tracks.predict()
+    p = points([[0.0, 0, 1700], [300.0, 0, 1000], [-300.0, 0, 1000]])
+    ids = tracks.associate(p)
+    tracks.label(ids[[1]], ["Wrist"])  # a label clicked on the second point's POI
+    frame = tracks.commit(p, ids)
+    names = [tracks.columns[c] for c in frame.column.tolist()]
+    assert tracks.columns[:2] == ["Head", "Wrist"]
+    assert names == ["M001", "Wrist", "M002"]  # the others in order of appearance
