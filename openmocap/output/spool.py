@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from abc import abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -330,9 +331,9 @@ class SpooledWriter(MarkerWriter):
             raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
         self.names = names
 
+    @abstractmethod
     def publish(self, samples: Samples) -> None:
         """Write ``self.path`` atomically from the spooled samples."""
-        raise NotImplementedError
 
     def close(self) -> None:
         if self._spool is None:
