@@ -188,16 +188,20 @@ class OSCStreamer:
         item = (int(index), float(time), markers.names, np.array(markers.xyz, dtype=np.float64))
         with self._lock:
             self.stats.queued += 1
-            while True:
+            self._put_dropping_oldest(item)
+
+    def _put_dropping_oldest(self, item: object) -> None:
+        """Queue ``item`` now, dropping the oldest frames to make room (hold the lock)."""
+        while True:
+            try:
+                self._queue.put_nowait(item)
+                return
+            except queue.Full:
                 try:
-                    self._queue.put_nowait(item)
-                    return
-                except queue.Full:
-                    try:
-                        self._queue.get_nowait()
-                        self.stats.dropped += 1
-                    except queue.Empty:
-                        pass
+                    self._queue.get_nowait()
+                    self.stats.dropped += 1
+                except queue.Empty:
+                    pass
 
     def _run(self) -> None:
         while True:
@@ -221,16 +225,7 @@ class OSCStreamer:
             self._queue.put(_STOP, timeout=timeout)
         except queue.Full:  # the sender is stuck: give up the waiting frames
             with self._lock:
-                while True:
-                    try:
-                        self._queue.put_nowait(_STOP)
-                        break
-                    except queue.Full:
-                        try:
-                            self._queue.get_nowait()
-                            self.stats.dropped += 1
-                        except queue.Empty:
-                            pass
+                self._put_dropping_oldest(_STOP)
         self._thread.join(timeout)
         close = getattr(self.client, "close", None)
         if close is not None and not self._thread.is_alive():
