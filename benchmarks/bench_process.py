@@ -9,7 +9,7 @@ Prints, from one run on one rendered take:
 - peak resident memory of `openmocap process` on a short and a 4x longer
   take (it must not grow with the take's length).
 
-Run: python benchmarks/bench_process.py [--frames 800]
+Run: python benchmarks/bench_process.py [--frames 800] [--mode tracks|labelled]
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from openmocap.cameras.base import Camera
 from openmocap.cameras.playback import PlaybackCamera
 from openmocap.core import Core
 from openmocap.labels.labels_file import read_labels
+from openmocap.settings import Settings
 from openmocap.take import open_take
 from openmocap.types import Frame
 
@@ -52,10 +53,12 @@ class DecodedCamera(Camera):
         return self.frames[self._next - 1]
 
 
-def run_core(take_path: Path, cameras: list[Camera], out: Path):
+def run_core(take_path: Path, cameras: list[Camera], out: Path, mode: str):
     take = open_take(take_path)
     calibration = load_calibration(take.calibration_path)
-    core = Core(cameras, calibration, read_labels(take.labels_path))
+    settings = Settings()
+    settings.reconstruction.mode = mode
+    core = Core(cameras, calibration, read_labels(take.labels_path), settings)
     writer = TRCWriter(out, core.names, take.rate, calibration.units)
     start = time.perf_counter()
     summary = core.run([writer])
@@ -75,6 +78,8 @@ def peak_rss_mb(take: Path, frames: int, out: Path) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=800)
+    parser.add_argument("--mode", choices=["tracks", "labelled"], default="tracks",
+                        help="reconstruction.mode (default: tracks, as `openmocap process`)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         take_path = render_take(Path(tmp) / "walk", n_cameras=4, n_frames=args.frames)
@@ -82,10 +87,11 @@ def main() -> None:
         out = Path(tmp) / "out.trc"
 
         playback = [PlaybackCamera(take, n) for n in take.cameras]
-        summary, wall, n_markers = run_core(take_path, playback, out)
+        summary, wall, n_markers = run_core(take_path, playback, out, args.mode)
         camera_frames = summary.frames * len(playback)
         decode = sum(c.decode_seconds for c in playback)
-        print(f"take: {len(playback)} cameras x {summary.frames} frames, {n_markers} markers")
+        print(f"take: {len(playback)} cameras x {summary.frames} frames, {n_markers} markers, "
+              f"mode {args.mode}")
         print(f"process from PNG: {camera_frames / wall:8.0f} camera-frames/s "
               f"(decoding {decode / camera_frames * 1e6:.0f} us per camera-frame, "
               "summed over the threads)")
@@ -93,7 +99,7 @@ def main() -> None:
         decoded = [DecodedCamera(PlaybackCamera(take, n)) for n in take.cameras]
         best = None
         for _ in range(3):
-            summary, wall, _ = run_core(take_path, decoded, out)
+            summary, wall, _ = run_core(take_path, decoded, out, args.mode)
             best = wall if best is None else min(best, wall)
         assert best is not None
         print(f"process, decoding counted apart: {camera_frames / best:8.0f} camera-frames/s "

@@ -2,7 +2,9 @@
 
 Everything here is batched: arrays are ``(C, N, ...)`` over C cameras and N
 points (or ``(N, ...)`` for 3D points), a missing observation is ``NaN``, and
-there is no Python loop over points or cameras on the numeric path.
+each function is one call of a compiled kernel (numba, releasing the GIL) over
+all its points: per frame, a capture calls these a few times with a few dozen
+points, where the cost of many small numpy calls would dominate.
 
 The linear method is Hartley & Zisserman, *Multiple View Geometry*, 2nd ed.,
 section 12.2: each camera that sees a point contributes two rows
@@ -27,15 +29,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from openmocap.calibration.camera import Calibration, CameraModel
 
+_kernel = njit(cache=True, nogil=True, error_model="numpy")
+
 METHODS = ("eigh", "svd")
-"""``"eigh"``: smallest eigenvector of the 4x4 ``AᵀA`` (the default; the solve
-takes about 1.6 µs per point for 6 cameras); ``"svd"``: smallest right singular
-vector of the ``2C x 4`` ``A`` (about 4 µs). Forming ``AᵀA`` squares the
-condition number, which the conditioning keeps harmless: both give the same
-point to well under a micrometre (see the tests)."""
+"""``"eigh"``: smallest eigenvector of the 4x4 ``AᵀA``, by inverse iteration (the
+default; about 1-2 µs per point for 6 cameras, undistortion and residual included);
+``"svd"``: smallest right singular vector of the ``2C x 4`` ``A`` by LAPACK (about
+3 times slower). Forming ``AᵀA`` squares the condition number, which the
+conditioning keeps harmless: both give the same point to well under a micrometre
+(see the tests)."""
 
 
 @dataclass(frozen=True)
@@ -130,14 +136,20 @@ def triangulate(
     extrinsics = np.asarray(extrinsics, dtype=np.float64)
     _check_shape("extrinsics", extrinsics, (None, 3, 4))
     _check_shape("points", points, (len(extrinsics), None, 2))
-    n_cams, n_points = points.shape[:2]
-    seen = np.isfinite(points).all(axis=2)  # (C, N)
-    ok = seen.sum(axis=0) >= max(min_cameras, 2)
-    out = np.full((n_points, 3), np.nan)
-    if not ok.any():
+    out = np.full((points.shape[1], 3), np.nan)
+    if points.shape[1] == 0:
         return out
 
-    # Conditioning: world' = (world - centre) / scale puts the rig at unit size.
+    P, scale, centre = _conditioned(extrinsics)
+    points = np.ascontiguousarray(points)
+    _triangulate_points(points, P, max(min_cameras, 2), method == "eigh", scale, centre, out)
+    return out
+
+
+def _conditioned(extrinsics: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Projection matrices (C, 3, 4) of the rig moved and scaled so that its camera
+    centres have their mean at the origin and an RMS distance of 1 from it:
+    world' = (world - centre) / scale. Returns (P, scale, centre)."""
     R, t = extrinsics[:, :, :3], extrinsics[:, :, 3]
     centres = -np.einsum("cji,cj->ci", R, t)
     centre = centres.mean(axis=0)
@@ -145,41 +157,7 @@ def triangulate(
     if not scale > 0:  # one camera, or all at one place
         scale = float(np.linalg.norm(t, axis=1).mean()) or 1.0
     P = np.concatenate([R, ((R @ centre + t) / scale)[:, :, None]], axis=2)
-
-    xy = points[:, ok].transpose(1, 0, 2)  # (k, C, 2)
-    mask = seen[:, ok].T  # (k, C)
-    xy = np.where(mask[:, :, None], xy, 0.0)
-    rows = xy[:, :, :, None] * P[None, :, 2:3, :] - P[None, :, :2, :]  # (k, C, 2, 4)
-    rows *= mask[:, :, None, None]
-
-    # First estimate, for the depths only: inhomogeneous (w = 1) normal equations.
-    A = rows.reshape(-1, 2 * n_cams, 4)
-    M = A.transpose(0, 2, 1) @ A
-    damping = 1e-12 * np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3)
-    first = np.linalg.solve(M[:, :3, :3] + damping, -M[:, :3, 3:])[:, :, 0]  # (k, 3)
-
-    # Rows over the point's depth in each camera: the residual of a row is then the
-    # image error itself (Hartley & Sturm's iterative linear method, one iteration).
-    depth = np.abs(first @ P[:, 2, :3].T + P[:, 2, 3])  # (k, C)
-    weight = 1.0 / np.maximum(depth, 1e-3)
-    A = (rows * weight[:, :, None, None]).reshape(-1, 2 * n_cams, 4)
-    if method == "eigh":
-        homogeneous = np.linalg.eigh(A.transpose(0, 2, 1) @ A)[1][:, :, 0]
-    else:
-        homogeneous = np.linalg.svd(A, full_matrices=False)[2][:, -1, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out[ok] = homogeneous[:, :3] / homogeneous[:, 3:] * scale + centre
-    return out
-
-
-def _distort(x: np.ndarray, y: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """OpenCV's radial-tangential model on ``(C, N)`` normalised coordinates, ``dist`` (C, 5)."""
-    k1, k2, p1, p2, k3 = (dist[:, i, None] for i in range(5))
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return xd, yd
+    return np.ascontiguousarray(P), scale, centre
 
 
 def project_points(cameras: Rig, xyz: np.ndarray) -> np.ndarray:
@@ -191,15 +169,9 @@ def project_points(cameras: Rig, xyz: np.ndarray) -> np.ndarray:
     rig = CameraArrays.of(cameras)
     xyz = np.asarray(xyz, dtype=np.float64)
     _check_shape("xyz", xyz, (None, 3))
-    cam = xyz @ rig.R.transpose(0, 2, 1) + rig.t[:, None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x, y = cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2]
-    with np.errstate(over="ignore", invalid="ignore"):
-        xd, yd = _distort(x, y, rig.dist)
-    K = rig.K
-    u = K[:, 0, 0, None] * xd + K[:, 0, 1, None] * yd + K[:, 0, 2, None]
-    v = K[:, 1, 1, None] * yd + K[:, 1, 2, None]
-    return np.stack([u, v], axis=-1)
+    out = np.empty((len(rig), len(xyz), 2))
+    _project(rig.R, rig.t, rig.K, rig.dist, np.ascontiguousarray(xyz), out)
+    return out
 
 
 def undistort_points(
@@ -208,7 +180,7 @@ def undistort_points(
     """Distorted pixels ``(C, N, 2)`` -> undistorted normalised coordinates ``(C, N, 2)``.
 
     The exact inverse of :func:`project_points`'s distortion, by Newton's
-    method on all cameras at once (what ``cv2.undistortPoints`` with a
+    method on each point (what ``cv2.undistortPoints`` with a
     convergence criterion computes, one camera at a time). NaN stays NaN; a
     point whose solution does not map back to within ``tolerance_px`` pixels
     (distortion too strong to invert there) comes out NaN.
@@ -216,38 +188,10 @@ def undistort_points(
     rig = CameraArrays.of(cameras)
     pixels = np.asarray(pixels, dtype=np.float64)
     _check_shape("pixels", pixels, (len(rig), None, 2))
-    K = rig.K
-    fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
-    yd = (pixels[..., 1] - K[:, 1, 2, None]) / fy
-    xd = (pixels[..., 0] - K[:, 0, 2, None] - K[:, 0, 1, None] * yd) / fx
-    if not rig.dist.any():
-        return np.stack([xd, yd], axis=-1)
-    k1, k2, p1, p2, k3 = (rig.dist[:, i, None] for i in range(5))
-    x, y = xd.copy(), yd.copy()
-    step_tolerance = 1e-3 * tolerance_px / float(K[:, 0, 0].max())
-    with np.errstate(all="ignore"):  # diverging points end up NaN below
-        for _ in range(max_iterations):
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = 2 * (k1 + r2 * (2 * k2 + 3 * k3 * r2))  # d radial / d r, over r
-            ex = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
-            ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
-            jxx = radial + x * x * dradial + 2 * p1 * y + 6 * p2 * x
-            jxy = x * y * dradial + 2 * p1 * x + 2 * p2 * y
-            jyy = radial + y * y * dradial + 6 * p1 * y + 2 * p2 * x
-            det = jxx * jyy - jxy * jxy
-            dx = (jyy * ex - jxy * ey) / det
-            dy = (jxx * ey - jxy * ex) / det
-            x -= dx
-            y -= dy
-            if not (np.abs(dx) + np.abs(dy) > step_tolerance).any():
-                break
-        bx, by = _distort(x, y, rig.dist)
-        miss = np.hypot((bx - xd) * fx, (by - yd) * fy)
-        bad = ~(miss <= tolerance_px)
-    x[bad] = np.nan
-    y[bad] = np.nan
-    return np.stack([x, y], axis=-1)
+    out = np.empty(pixels.shape)
+    _undistort(rig.K, rig.dist, np.ascontiguousarray(pixels), int(max_iterations),
+               float(tolerance_px), out)
+    return out
 
 
 def reprojection_errors(cameras: Rig, xyz: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -312,3 +256,272 @@ def triangulate_pixels(
     xyz = triangulate(normalised, rig.extrinsics, min_cameras=min_cameras, method=method)
     used = np.isfinite(normalised).all(axis=2).T & np.isfinite(xyz).all(axis=1)[:, None]
     return xyz, reprojection_residual(rig, xyz, pixels, used), used
+
+
+def triangulate_checked(
+    calibration: Rig,
+    pixels: np.ndarray,
+    *,
+    min_cameras: int = 2,
+    max_residual_px: float = np.inf,
+    retry: bool = True,
+    method: str = "eigh",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`triangulate_pixels`, keeping only points that reproject within ``max_residual_px``.
+
+    A point whose RMS reprojection error exceeds the limit, and that more
+    than ``min_cameras`` cameras saw, is solved again leaving out each of its
+    cameras in turn (with ``retry``); the best of those replaces it if it has
+    a lower error. A point still over the limit comes out NaN with no camera
+    used. Arguments and results are those of :func:`triangulate_pixels`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+    rig = CameraArrays.of(calibration)
+    pixels = np.ascontiguousarray(pixels, dtype=np.float64)
+    _check_shape("pixels", pixels, (len(rig), None, 2))
+    n_points = pixels.shape[1]
+    xyz = np.full((n_points, 3), np.nan)
+    residual = np.full(n_points, np.nan)
+    used = np.zeros((n_points, len(rig)), dtype=bool)
+    normalised = undistort_points(rig, pixels)
+    P, scale, centre = _conditioned(rig.extrinsics)
+    _triangulate_checked(
+        rig.R, rig.t, rig.K, rig.dist, P, scale, centre, pixels, normalised,
+        max(int(min_cameras), 2), float(max_residual_px), bool(retry), method == "eigh",
+        xyz, residual, used,
+    )
+    return xyz, residual, used
+
+
+@_kernel
+def _solve_spd(A, b, n, damping, x):
+    """Solve ``(A[:n, :n] + damping I) x = b[:n]`` (A symmetric positive semi-definite) by
+    Gaussian elimination with partial pivoting, in scratch copies; writes ``x[:n]``."""
+    M = np.empty((4, 5))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = A[i, j]
+        M[i, i] += damping
+        M[i, n] = b[i]
+    for k in range(n):
+        pivot = k
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > abs(M[pivot, k]):
+                pivot = i
+        if pivot != k:
+            for j in range(k, n + 1):
+                M[k, j], M[pivot, j] = M[pivot, j], M[k, j]
+        for i in range(k + 1, n):
+            f = M[i, k] / M[k, k]
+            for j in range(k, n + 1):
+                M[i, j] -= f * M[k, j]
+    for i in range(n - 1, -1, -1):
+        total = M[i, n]
+        for j in range(i + 1, n):
+            total -= M[i, j] * x[j]
+        x[i] = total / M[i, i]
+
+
+@_kernel
+def _normal_matrix(points, n, use, P, weight, M):
+    """``M = AᵀA`` (4, 4) of the DLT rows of point ``n`` over the cameras ``use``, each
+    camera's two rows scaled by ``weight[c]``."""
+    M[:] = 0.0
+    row = np.empty(4)
+    for c in range(points.shape[0]):
+        if not use[c]:
+            continue
+        for k in range(2):
+            coordinate = points[c, n, k]
+            for j in range(4):
+                row[j] = weight[c] * (coordinate * P[c, 2, j] - P[c, k, j])
+            for i in range(4):
+                for j in range(4):
+                    M[i, j] += row[i] * row[j]
+
+
+@_kernel
+def _solve_point(points, n, use, P, use_eigh, scale, centre, out):
+    """Triangulate point ``n`` of ``points`` (C, N, 2) from the cameras ``use`` (C,) bool
+    (each with a finite observation) into ``out`` (3,), with conditioned ``P`` (C, 3, 4)."""
+    n_cams = points.shape[0]
+    weight = np.ones(n_cams)
+    M = np.empty((4, 4))
+    _normal_matrix(points, n, use, P, weight, M)
+    # First estimate, for the depths only: inhomogeneous (w = 1) normal equations.
+    trace = M[0, 0] + M[1, 1] + M[2, 2] + M[3, 3]
+    first = np.empty(4)
+    _solve_spd(M, -M[:3, 3], 3, 1e-12 * trace, first)
+    # Rows over the point's depth in each camera (Hartley & Sturm, one iteration).
+    for c in range(n_cams):
+        depth = abs(first[0] * P[c, 2, 0] + first[1] * P[c, 2, 1]
+                    + first[2] * P[c, 2, 2] + P[c, 2, 3])
+        weight[c] = 1.0 / max(depth, 1e-3)
+    _normal_matrix(points, n, use, P, weight, M)
+    if use_eigh:
+        # The eigenvector of the smallest eigenvalue, by inverse iteration from the first
+        # estimate: the eigenvalue is far below the others (it is the squared image error),
+        # so each step multiplies the error by their ratio and two or three steps suffice.
+        v = np.empty(4)
+        y = np.empty(4)
+        v[:3] = first[:3]
+        v[3] = 1.0
+        v /= np.sqrt((v * v).sum())
+        trace = M[0, 0] + M[1, 1] + M[2, 2] + M[3, 3]
+        for _ in range(8):
+            _solve_spd(M, v, 4, 1e-12 * trace, y)
+            y /= np.sqrt((y * y).sum())
+            if y[3] * v[3] < 0:
+                y = -y
+            change = np.abs(y - v).max()
+            v[:] = y
+            if change < 1e-15:
+                break
+        homogeneous = v
+    else:
+        rows = np.zeros((2 * n_cams, 4))
+        for c in range(n_cams):
+            if use[c]:
+                for k in range(2):
+                    for j in range(4):
+                        rows[2 * c + k, j] = weight[c] * (points[c, n, k] * P[c, 2, j]
+                                                          - P[c, k, j])
+        homogeneous = np.linalg.svd(rows, full_matrices=False)[2][-1, :]
+    for j in range(3):
+        out[j] = homogeneous[j] / homogeneous[3] * scale + centre[j]
+
+
+@_kernel
+def _triangulate_points(points, P, min_cameras, use_eigh, scale, centre, out):
+    """:func:`triangulate` for each point of ``points`` (C, N, 2) with conditioned
+    ``P`` (C, 3, 4); writes ``out`` (N, 3), leaving NaN where too few cameras."""
+    n_cams, n_points = points.shape[0], points.shape[1]
+    use = np.zeros(n_cams, dtype=np.bool_)
+    for n in range(n_points):
+        seen = 0
+        for c in range(n_cams):
+            use[c] = np.isfinite(points[c, n, 0]) and np.isfinite(points[c, n, 1])
+            seen += use[c]
+        if seen >= min_cameras:
+            _solve_point(points, n, use, P, use_eigh, scale, centre, out[n])
+
+
+@_kernel
+def _project_one(R, t, K, dist, c, X, Y, Z):
+    """World point (X, Y, Z) -> distorted pixel (u, v) in camera ``c``."""
+    cx = R[c, 0, 0] * X + R[c, 0, 1] * Y + R[c, 0, 2] * Z + t[c, 0]
+    cy = R[c, 1, 0] * X + R[c, 1, 1] * Y + R[c, 1, 2] * Z + t[c, 1]
+    cz = R[c, 2, 0] * X + R[c, 2, 1] * Y + R[c, 2, 2] * Z + t[c, 2]
+    x, y = cx / cz, cy / cz
+    k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return K[c, 0, 0] * xd + K[c, 0, 1] * yd + K[c, 0, 2], K[c, 1, 1] * yd + K[c, 1, 2]
+
+
+@_kernel
+def _project(R, t, K, dist, xyz, out):
+    """:func:`project_points` into ``out`` (C, N, 2)."""
+    for c in range(R.shape[0]):
+        for n in range(xyz.shape[0]):
+            out[c, n, 0], out[c, n, 1] = _project_one(
+                R, t, K, dist, c, xyz[n, 0], xyz[n, 1], xyz[n, 2]
+            )
+
+
+@_kernel
+def _rms(R, t, K, dist, pixels, n, use, xyz):
+    """RMS reprojection error (px) of ``xyz`` (3,) over the cameras ``use`` of point ``n``."""
+    total = 0.0
+    count = 0
+    for c in range(pixels.shape[0]):
+        if use[c]:
+            u, v = _project_one(R, t, K, dist, c, xyz[0], xyz[1], xyz[2])
+            total += (u - pixels[c, n, 0]) ** 2 + (v - pixels[c, n, 1]) ** 2
+            count += 1
+    return np.sqrt(total / count) if count else np.nan
+
+
+@_kernel
+def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, min_cameras,
+                         max_residual, retry, use_eigh, xyz, residual, used):
+    """:func:`triangulate_checked` into ``xyz`` (N, 3), ``residual`` (N,), ``used`` (N, C)."""
+    n_cams, n_points = pixels.shape[0], pixels.shape[1]
+    use = np.zeros(n_cams, dtype=np.bool_)
+    trial = np.zeros(n_cams, dtype=np.bool_)
+    point = np.empty(3)
+    for n in range(n_points):
+        seen = 0
+        for c in range(n_cams):
+            use[c] = np.isfinite(normalised[c, n, 0]) and np.isfinite(normalised[c, n, 1])
+            seen += use[c]
+        if seen < min_cameras:
+            continue
+        _solve_point(normalised, n, use, P, use_eigh, scale, centre, point)
+        best = _rms(R, t, K, dist, pixels, n, use, point)
+        xyz[n] = point
+        used[n] = use
+        if retry and not best <= max_residual and seen > min_cameras:
+            # Leave each camera out in turn; keep the best if it beats the full solution.
+            for left_out in range(n_cams):
+                if not use[left_out]:
+                    continue
+                trial[:] = use
+                trial[left_out] = False
+                _solve_point(normalised, n, trial, P, use_eigh, scale, centre, point)
+                error = _rms(R, t, K, dist, pixels, n, trial, point)
+                if error < best:
+                    best = error
+                    xyz[n] = point
+                    used[n] = trial
+        if best <= max_residual:
+            residual[n] = best
+        else:
+            xyz[n] = np.nan
+            used[n] = False
+
+
+@_kernel
+def _undistort(K, dist, pixels, max_iterations, tolerance_px, out):
+    """:func:`undistort_points` into ``out`` (C, N, 2), by Newton's method per point."""
+    step_tolerance = 1e-3 * tolerance_px / K[:, 0, 0].max()
+    for c in range(pixels.shape[0]):
+        fx, fy = K[c, 0, 0], K[c, 1, 1]
+        k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
+        for n in range(pixels.shape[1]):
+            yd = (pixels[c, n, 1] - K[c, 1, 2]) / fy
+            xd = (pixels[c, n, 0] - K[c, 0, 2] - K[c, 0, 1] * yd) / fx
+            x, y = xd, yd
+            if not (np.isfinite(x) and np.isfinite(y)):
+                out[c, n, 0] = np.nan
+                out[c, n, 1] = np.nan
+                continue
+            for _ in range(max_iterations):
+                r2 = x * x + y * y
+                radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                dradial = 2 * (k1 + r2 * (2 * k2 + 3 * k3 * r2))  # d radial / d r, over r
+                ex = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+                ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+                jxx = radial + x * x * dradial + 2 * p1 * y + 6 * p2 * x
+                jxy = x * y * dradial + 2 * p1 * x + 2 * p2 * y
+                jyy = radial + y * y * dradial + 6 * p1 * y + 2 * p2 * x
+                det = jxx * jyy - jxy * jxy
+                dx = (jyy * ex - jxy * ey) / det
+                dy = (jxx * ey - jxy * ex) / det
+                x -= dx
+                y -= dy
+                if not abs(dx) + abs(dy) > step_tolerance:
+                    break
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            bx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            by = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            if np.hypot((bx - xd) * fx, (by - yd) * fy) <= tolerance_px:
+                out[c, n, 0] = x
+                out[c, n, 1] = y
+            else:  # distortion too strong to invert there, or diverged
+                out[c, n, 0] = np.nan
+                out[c, n, 1] = np.nan

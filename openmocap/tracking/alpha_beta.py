@@ -5,7 +5,7 @@ labels at once (state arrays ``(m, 2)``):
 
 - predict (eq. 3.20-3.21): ``x_p = x_s + dt * v_s``, ``v_p = v_s``;
 - match: labels and detections are paired by one global assignment
-  (``scipy.optimize.linear_sum_assignment``) minimising the sum of squared
+  (:func:`~openmocap.tracking.gating.gated_pairs`) minimising the sum of squared
   distances from the predictions, where a pair farther apart than the gate
   (``TrackingSettings.gate_px``) is not allowed and leaving a label unmatched
   costs the gate squared. Unlike the original's per-label nearest-neighbour
@@ -30,10 +30,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+from numba import njit
 
 from openmocap.settings import TrackingSettings
 from openmocap.tracking.base import Tracker2D
+from openmocap.tracking.gating import gated_pairs
 from openmocap.types import POIs, Tracked2D
 
 
@@ -103,28 +104,14 @@ class AlphaBetaTracker(Tracker2D):
         self._hold_frames = max(1, math.ceil(self.hold_after / self._dt - 1e-9))
 
     def update(self, pois: POIs) -> Tracked2D:
-        alpha, beta, dt = self.settings.alpha, self.settings.beta, self._dt
-        moving = self._coasting < self._hold_frames
-        predicted = self._x + dt * self._v * moving[:, None]
-        label, detection = self._match(predicted, pois.xy)
-
-        measured = np.zeros(len(self.labels), dtype=bool)
-        measured[label] = True
-        x_m = pois.xy[detection]
-        xy = predicted.copy()
-        xy[label] = x_m
-        residual = x_m - predicted[label]
-        restart = ~moving[label]
-        x_new = np.where(restart[:, None], x_m, predicted[label] + alpha * residual)
-        v_new = np.where(restart[:, None], 0.0, self._v[label] + (beta / dt) * residual)
-
-        self._x = predicted
-        self._x[label] = x_new
-        self._v[label] = v_new
-        self._coasting += 1
-        self._coasting[label] = 0
-        # Entering the hold: forget the velocity it would otherwise keep on flying with.
-        self._v[self._coasting >= self._hold_frames] = 0.0
+        predicted, targets = _predict(self._x, self._v, self._coasting, self._live,
+                                      self._hold_frames, self._dt)
+        label, detection = gated_pairs(targets, pois.xy, self.gate, miss=self.gate * self.gate)
+        xy, measured = _correct(
+            self._x, self._v, self._coasting, predicted, label, detection,
+            np.ascontiguousarray(pois.xy, dtype=np.float64), self.settings.alpha,
+            self.settings.beta, self._dt, self._hold_frames,
+        )
         return Tracked2D(list(self.labels), xy, measured)
 
     def correct(self, index: np.ndarray, xy: np.ndarray, measured: bool) -> None:
@@ -143,39 +130,46 @@ class AlphaBetaTracker(Tracker2D):
         self._live[index] = True
         self._coasting[index] = 0 if measured else self._hold_frames
 
-    def _match(self, predicted: np.ndarray, detections: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """Label and detection indices of the gated minimum-cost assignment."""
-        live = np.flatnonzero(self._live)
-        if len(live) == 0 or len(detections) == 0:
-            return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
-        p = predicted[live]
-        cost = ((p[:, None, 0] - detections[None, :, 0]) ** 2
-                + (p[:, None, 1] - detections[None, :, 1]) ** 2)
-        gate2 = self.gate * self.gate
-        inside = cost <= gate2
-        per_label = inside.sum(axis=1)
-        per_detection = inside.sum(axis=0)
-        # A label with one candidate that no other label wants takes it: the assignment
-        # splits there, and only the contested rest goes to the solver.
-        only = inside.argmax(axis=1)
-        alone = (per_label == 1) & (per_detection[only] == 1)
-        label, detection = np.flatnonzero(alone), only[alone]
-        rows = np.flatnonzero((per_label > 0) & ~alone)
-        if len(rows):
-            cols = np.flatnonzero(inside[rows].any(axis=0))
-            sub = inside[rows][:, cols]
-            k = len(rows)
-            # Each label may take its own "unmatched" column at the cost of the gate squared;
-            # a pair outside the gate costs more than leaving all k labels unmatched.
-            forbidden = gate2 * (k + 1)
-            full = np.full((k, len(cols) + k), forbidden)
-            full[:, : len(cols)] = np.where(sub, cost[rows][:, cols], forbidden)
-            full[np.arange(k), len(cols) + np.arange(k)] = gate2
-            r, c = linear_sum_assignment(full)
-            real = c < len(cols)
-            r, c = r[real], c[real]
-            keep = sub[r, c]
-            label = np.concatenate([label, rows[r[keep]]])
-            detection = np.concatenate([detection, cols[c[keep]]])
-        return live[label], detection
+
+@njit(cache=True, nogil=True)
+def _predict(x, v, coasting, live, hold_frames, dt):
+    """Eq. 3.20-3.21 for every label: (predicted (m, 2), the same with NaN where not live)."""
+    predicted = np.empty_like(x)
+    targets = np.empty_like(x)
+    for i in range(x.shape[0]):
+        moving = 1.0 if coasting[i] < hold_frames else 0.0
+        for k in range(2):
+            predicted[i, k] = x[i, k] + dt * v[i, k] * moving
+            targets[i, k] = predicted[i, k] if live[i] else np.nan
+    return predicted, targets
+
+
+@njit(cache=True, nogil=True)
+def _correct(x, v, coasting, predicted, label, detection, detections, alpha, beta, dt,
+             hold_frames):
+    """Eq. 3.22-3.24 for the matched labels, coasting for the rest; updates ``x``, ``v``
+    and ``coasting`` in place and returns the reported (m, 2) positions and (m,) measured."""
+    xy = predicted.copy()
+    measured = np.zeros(x.shape[0], dtype=np.bool_)
+    x[:] = predicted
+    for k in range(label.shape[0]):
+        i, j = label[k], detection[k]
+        restart = coasting[i] >= hold_frames
+        measured[i] = True
+        for d in range(2):
+            x_m = detections[j, d]
+            xy[i, d] = x_m
+            residual = x_m - predicted[i, d]
+            if restart:
+                x[i, d] = x_m
+                v[i, d] = 0.0
+            else:
+                x[i, d] = predicted[i, d] + alpha * residual
+                v[i, d] = v[i, d] + (beta / dt) * residual
+    for i in range(x.shape[0]):
+        coasting[i] = 0 if measured[i] else coasting[i] + 1
+        if coasting[i] >= hold_frames:
+            # Entering the hold: forget the velocity it would otherwise keep on flying with.
+            v[i, 0] = 0.0
+            v[i, 1] = 0.0
+    return xy, measured

@@ -8,7 +8,7 @@ back on the POI at the marker's projection.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+from numba import njit
 
 from openmocap.labels.labels_file import bind_labels
 from openmocap.reconstruction.triangulation import (
@@ -18,6 +18,7 @@ from openmocap.reconstruction.triangulation import (
     undistort_points,
 )
 from openmocap.tracking.base import Tracker2D
+from openmocap.tracking.gating import gated_pairs
 from openmocap.types import CameraView, Markers3D, POIs, Tracked2D
 
 
@@ -89,13 +90,32 @@ class LabelTracking:
 
 def _matched(tracked: Tracked2D, pois_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(label rows, POI rows) of the measured labels: the POI at each one's position."""
-    rows = np.flatnonzero(tracked.measured)
-    if len(rows) == 0 or len(pois_xy) == 0:
-        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
-    gap = np.abs(tracked.xy[rows, None, :] - pois_xy[None, :, :]).max(axis=2)
-    columns = np.argmin(gap, axis=1)
-    exact = gap[np.arange(len(rows)), columns] <= 1e-9
-    return rows[exact], columns[exact]
+    return _sitting_on(
+        np.ascontiguousarray(tracked.xy, dtype=np.float64),
+        np.ascontiguousarray(tracked.measured, dtype=np.bool_),
+        np.ascontiguousarray(pois_xy, dtype=np.float64).reshape(-1, 2),
+        1e-9,
+    )
+
+
+@njit(cache=True, nogil=True)
+def _sitting_on(xy, measured, pois_xy, tolerance):
+    """Rows of ``measured`` labels at ``xy`` (m, 2) and the first POI of ``pois_xy``
+    (n, 2) within ``tolerance`` px of each (in both coordinates)."""
+    rows = np.empty(xy.shape[0], dtype=np.intp)
+    cols = np.empty(xy.shape[0], dtype=np.intp)
+    k = 0
+    for i in range(xy.shape[0]):
+        if not measured[i]:
+            continue
+        for j in range(pois_xy.shape[0]):
+            if (abs(pois_xy[j, 0] - xy[i, 0]) <= tolerance
+                    and abs(pois_xy[j, 1] - xy[i, 1]) <= tolerance):
+                rows[k] = i
+                cols[k] = j
+                k += 1
+                break
+    return rows[:k], cols[:k]
 
 
 JITTER_MM = 10.0
@@ -228,8 +248,12 @@ class Feedback3D:
         """POIs of camera ``c`` that no used label sits on and no two markers project near."""
         tracked = view.tracked
         assert tracked is not None
-        free = _free_pois(view.pois.xy, tracked, markers.cameras[:, c])
-        return free[_unambiguous(view.pois.xy[free], projected[found], self.radius)]
+        taken = tracked.xy[markers.cameras[:, c] & tracked.measured]
+        return _free_unambiguous(
+            np.ascontiguousarray(view.pois.xy, dtype=np.float64).reshape(-1, 2),
+            np.ascontiguousarray(taken, dtype=np.float64),
+            np.ascontiguousarray(projected[found]), float(self.radius),
+        )
 
     def _seed(self, views: list[CameraView], free: list[np.ndarray], row: int, a: int) -> bool:
         """Find label ``row``, measured in camera ``a`` only, in two more cameras.
@@ -289,36 +313,36 @@ class Feedback3D:
         tracked.measured[rows] = False
 
 
-def _unambiguous(pois_xy: np.ndarray, projections: np.ndarray, radius: float) -> np.ndarray:
-    """(n,) bool: POIs that at most one marker projects within ``radius`` of."""
-    if len(pois_xy) == 0:
-        return np.zeros(0, dtype=bool)
-    near = np.linalg.norm(pois_xy[:, None, :] - projections[None, :, :], axis=2) <= radius
-    return near.sum(axis=1) <= 1
-
-
-def _free_pois(pois_xy: np.ndarray, tracked: Tracked2D, used: np.ndarray) -> np.ndarray:
-    """Indices of the POIs no label that the reconstruction used is sitting on."""
-    taken = tracked.xy[used & tracked.measured]
-    if len(taken) == 0 or len(pois_xy) == 0:
-        return np.arange(len(pois_xy))
-    gap = np.abs(pois_xy[:, None, :] - taken[None, :, :]).max(axis=2).min(axis=1)
-    return np.flatnonzero(gap > 1e-6)
+@njit(cache=True, nogil=True)
+def _free_unambiguous(pois_xy, taken_xy, projections, radius):
+    """Indices of the POIs (n, 2) that no label of ``taken_xy`` (k, 2) sits on (within
+    1e-6 px) and that at most one of ``projections`` (p, 2) lies within ``radius`` of."""
+    out = np.empty(pois_xy.shape[0], dtype=np.intp)
+    k = 0
+    radius2 = radius * radius
+    for j in range(pois_xy.shape[0]):
+        x, y = pois_xy[j, 0], pois_xy[j, 1]
+        taken = False
+        for i in range(taken_xy.shape[0]):
+            if max(abs(x - taken_xy[i, 0]), abs(y - taken_xy[i, 1])) <= 1e-6:
+                taken = True
+                break
+        if taken:
+            continue
+        near = 0
+        for i in range(projections.shape[0]):
+            dx, dy = x - projections[i, 0], y - projections[i, 1]
+            if dx * dx + dy * dy <= radius2:
+                near += 1
+        if near <= 1:
+            out[k] = j
+            k += 1
+    return out[:k]
 
 
 def _nearest(
     targets: np.ndarray, points: np.ndarray, radius: float, allowed: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gated one-to-one pairing: (target rows, point rows) within ``radius``
-    (and ``allowed``, a ``(targets, points)`` mask)."""
-    if len(targets) == 0 or len(points) == 0:
-        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
-    distance = np.linalg.norm(targets[:, None, :] - points[None, :, :], axis=2)
-    inside = distance <= radius
-    if allowed is not None:
-        inside &= allowed
-    if not inside.any():
-        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
-    rows, cols = linear_sum_assignment(np.where(inside, distance, 1e6))
-    keep = inside[rows, cols]
-    return rows[keep], cols[keep]
+    (and ``allowed``, a ``(targets, points)`` mask), as many as possible, nearest first."""
+    return gated_pairs(targets, points, radius, squared=False, allowed=allowed)
