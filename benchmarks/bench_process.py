@@ -1,4 +1,4 @@
-"""`process` throughput and memory: 4 cameras, the packaged walk (~40 markers).
+"""`process` throughput and memory: 4 cameras x 40 markers (OpenSim's test_walking.trc).
 
 Prints, from one run on one rendered take:
 - camera-frames per second of the whole `process` path reading PNGs, and the
@@ -8,6 +8,9 @@ Prints, from one run on one rendered take:
 - per-stage seconds per camera-frame;
 - peak resident memory of `openmocap process` on a short and a 4x longer
   take (it must not grow with the take's length).
+
+The motion is ``../shared/data/opensim/test_walking.trc`` (40 markers) when that folder is
+beside the repository, else the packaged 28-marker walk (printed).
 
 Run: python benchmarks/bench_process.py [--frames 800] [--mode tracks|labelled]
 """
@@ -21,17 +24,20 @@ import tempfile
 import time
 from pathlib import Path
 
-from openmocap.output.trc import TRCWriter
-from openmocap.synthetic.take import render_take
-
 from openmocap.calibration.io import load_calibration
 from openmocap.cameras.base import Camera
 from openmocap.cameras.playback import PlaybackCamera
 from openmocap.core import Core
 from openmocap.labels.labels_file import read_labels
+from openmocap.output.trc import TRCWriter
 from openmocap.settings import Settings
+from openmocap.synthetic.take import render_take
 from openmocap.take import open_take
 from openmocap.types import Frame
+
+FORTY_MARKERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "opensim" / (
+    "test_walking.trc"
+)
 
 
 class DecodedCamera(Camera):
@@ -80,9 +86,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=800)
     parser.add_argument("--mode", choices=["tracks", "labelled"], default="tracks",
                         help="reconstruction.mode (default: tracks, as `openmocap process`)")
+    parser.add_argument("--motion", type=Path, default=FORTY_MARKERS,
+                        help="BVH/C3D/TRC to render (default: OpenSim's 40-marker walk)")
     args = parser.parse_args()
+    motion = args.motion if args.motion.is_file() else None
+    if motion is None:
+        print(f"{args.motion} not found: rendering the packaged walk instead")
     with tempfile.TemporaryDirectory() as tmp:
-        take_path = render_take(Path(tmp) / "walk", n_cameras=4, n_frames=args.frames)
+        take_path = render_take(Path(tmp) / "walk", motion, n_cameras=4, n_frames=args.frames)
         take = open_take(take_path)
         out = Path(tmp) / "out.trc"
 
@@ -90,7 +101,8 @@ def main() -> None:
         summary, wall, n_markers = run_core(take_path, playback, out, args.mode)
         camera_frames = summary.frames * len(playback)
         decode = sum(c.decode_seconds for c in playback)
-        print(f"take: {len(playback)} cameras x {summary.frames} frames, {n_markers} markers, "
+        print(f"take: {len(playback)} cameras x {summary.frames} frames of "
+              f"{motion.name if motion else 'the packaged walk'}, {n_markers} markers output, "
               f"mode {args.mode}")
         print(f"process from PNG: {camera_frames / wall:8.0f} camera-frames/s "
               f"(decoding {decode / camera_frames * 1e6:.0f} us per camera-frame, "
