@@ -181,17 +181,16 @@ class Feedback3D:
             return
         predicted, age = prediction
         projected = project_points(self.rig, predicted)
-        # The allowance in pixels: mm at the marker's depth in each camera.
-        depth = np.einsum("cij,nj->cni", self.rig.R, predicted)[..., 2] + self.rig.t[:, None, 2]
-        px_per_mm = self.rig.K[:, 0, 0, None] / (depth * self.mm_per_unit)
-        tolerance = 2 * self.radius + self.allowance(age)[None, :] * px_per_mm
-        for c, view in enumerate(views):
-            tracked = view.tracked
-            assert tracked is not None
-            distance = np.linalg.norm(tracked.xy - projected[c], axis=1)
-            astray = np.flatnonzero(tracked.measured & (distance > tolerance[c]))
-            if len(astray):
-                self._withdraw(c, tracked, astray, projected[c, astray])
+        tracked = [view.tracked for view in views]
+        astray = _astray(
+            np.stack([t.xy for t in tracked]), np.stack([t.measured for t in tracked]),  # type: ignore[union-attr]
+            projected, predicted, self.rig.R, self.rig.t, self.rig.K[:, 0, 0],
+            2 * self.radius, self.allowance(age) / self.mm_per_unit,
+        )
+        for c, rows in enumerate(astray):
+            if rows.any():
+                rows = np.flatnonzero(rows)
+                self._withdraw(c, tracked[c], rows, projected[c, rows])  # type: ignore[arg-type]
 
     def allowance(self, age: np.ndarray) -> np.ndarray:
         """(m,) mm: how far from its prediction a marker missing ``age`` frames may be."""
@@ -311,6 +310,25 @@ class Feedback3D:
         self.trackers[c].correct(rows, xy, measured=False)
         tracked.xy[rows] = xy
         tracked.measured[rows] = False
+
+
+@njit(cache=True, nogil=True)
+def _astray(xy, measured, projected, predicted, R, t, focal, base_px, allowance):
+    """(C, m) bool: the measured labels (``xy`` (C, m, 2), ``measured`` (C, m)) farther
+    from their predicted marker's projection than ``base_px`` plus ``allowance`` (m,),
+    in calibration units, seen at the marker's depth in each camera."""
+    n_cams, m = measured.shape
+    out = np.zeros((n_cams, m), dtype=np.bool_)
+    for c in range(n_cams):
+        for i in range(m):
+            if not measured[c, i]:
+                continue
+            depth = (R[c, 2, 0] * predicted[i, 0] + R[c, 2, 1] * predicted[i, 1]
+                     + R[c, 2, 2] * predicted[i, 2] + t[c, 2])
+            tolerance = base_px + allowance[i] * focal[c] / depth
+            distance = np.hypot(xy[c, i, 0] - projected[c, i, 0], xy[c, i, 1] - projected[c, i, 1])
+            out[c, i] = distance > tolerance
+    return out
 
 
 @njit(cache=True, nogil=True)
