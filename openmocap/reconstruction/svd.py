@@ -30,11 +30,9 @@ class SVDReconstructor(Reconstructor):
         settings: ReconstructionSettings | None = None,
         *,
         retry: bool = True,
-        method: str = "eigh",
     ) -> None:
         super().__init__(calibration, settings)
         self.retry = retry
-        self.method = method
         self._rig = CameraArrays.of(calibration)
 
     def reconstruct(self, views: list[CameraView]) -> Markers3D:
@@ -57,6 +55,6 @@ class SVDReconstructor(Reconstructor):
         ).reshape(len(views), len(labels), 2)
         xyz, residual, used = triangulate_checked(
             self._rig, pixels, min_cameras=self.settings.min_cameras,
-            max_residual_px=self.settings.max_residual_px, retry=self.retry, method=self.method,
+            max_residual_px=self.settings.max_residual_px, retry=self.retry,
         )
         return Markers3D(labels, xyz, residual, used)

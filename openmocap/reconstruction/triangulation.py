@@ -38,8 +38,8 @@ _kernel = njit(cache=True, nogil=True, error_model="numpy")
 METHODS = ("eigh", "svd")
 """``"eigh"``: smallest eigenvector of the 4x4 ``AᵀA``, by inverse iteration (the
 default; about 1-2 µs per point for 6 cameras, undistortion and residual included);
-``"svd"``: smallest right singular vector of the ``2C x 4`` ``A`` by LAPACK (about
-3 times slower). Forming ``AᵀA`` squares the condition number, which the
+``"svd"``: smallest right singular vector of the ``2C x 4`` ``A`` by LAPACK, batched in
+numpy (about 3 times slower; a reference). Forming ``AᵀA`` squares the condition number, which the
 conditioning keeps harmless: both give the same point to well under a micrometre
 (see the tests)."""
 
@@ -141,8 +141,36 @@ def triangulate(
         return out
 
     P, scale, centre = _conditioned(extrinsics)
-    points = np.ascontiguousarray(points)
-    _triangulate_points(points, P, max(min_cameras, 2), method == "eigh", scale, centre, out)
+    if method == "svd":
+        return _triangulate_svd(points, P, max(min_cameras, 2), scale, centre, out)
+    _triangulate_points(np.ascontiguousarray(points), P, max(min_cameras, 2), scale, centre, out)
+    return out
+
+
+def _triangulate_svd(
+    points: np.ndarray, P: np.ndarray, min_cameras: int, scale: float, centre: np.ndarray,
+    out: np.ndarray,
+) -> np.ndarray:
+    """:func:`triangulate`'s ``"svd"`` method, batched in numpy (a reference, not the fast path)."""
+    n_cams = len(P)
+    seen = np.isfinite(points).all(axis=2)  # (C, N)
+    ok = seen.sum(axis=0) >= min_cameras
+    if not ok.any():
+        return out
+    mask = seen[:, ok].T  # (k, C)
+    xy = np.where(mask[:, :, None], points[:, ok].transpose(1, 0, 2), 0.0)  # (k, C, 2)
+    rows = xy[:, :, :, None] * P[None, :, 2:3, :] - P[None, :, :2, :]  # (k, C, 2, 4)
+    rows *= mask[:, :, None, None]
+    A = rows.reshape(-1, 2 * n_cams, 4)
+    M = A.transpose(0, 2, 1) @ A
+    damping = 1e-12 * np.trace(M, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+    first = np.linalg.solve(M[:, :3, :3] + damping, -M[:, :3, 3:])[:, :, 0]  # (k, 3)
+    depth = np.abs(first @ P[:, 2, :3].T + P[:, 2, 3])  # (k, C)
+    weight = 1.0 / np.maximum(depth, 1e-3)
+    A = (rows * weight[:, :, None, None]).reshape(-1, 2 * n_cams, 4)
+    homogeneous = np.linalg.svd(A, full_matrices=False)[2][:, -1, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out[ok] = homogeneous[:, :3] / homogeneous[:, 3:] * scale + centre
     return out
 
 
@@ -265,18 +293,15 @@ def triangulate_checked(
     min_cameras: int = 2,
     max_residual_px: float = np.inf,
     retry: bool = True,
-    method: str = "eigh",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`triangulate_pixels`, keeping only points that reproject within ``max_residual_px``.
+    """:func:`triangulate_pixels` (``"eigh"``), keeping points that reproject within a limit.
 
-    A point whose RMS reprojection error exceeds the limit, and that more
+    A point whose RMS reprojection error exceeds ``max_residual_px``, and that more
     than ``min_cameras`` cameras saw, is solved again leaving out each of its
     cameras in turn (with ``retry``); the best of those replaces it if it has
     a lower error. A point still over the limit comes out NaN with no camera
     used. Arguments and results are those of :func:`triangulate_pixels`.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
     rig = CameraArrays.of(calibration)
     pixels = np.ascontiguousarray(pixels, dtype=np.float64)
     _check_shape("pixels", pixels, (len(rig), None, 2))
@@ -288,8 +313,7 @@ def triangulate_checked(
     P, scale, centre = _conditioned(rig.extrinsics)
     _triangulate_checked(
         rig.R, rig.t, rig.K, rig.dist, P, scale, centre, pixels, normalised,
-        max(int(min_cameras), 2), float(max_residual_px), bool(retry), method == "eigh",
-        xyz, residual, used,
+        max(int(min_cameras), 2), float(max_residual_px), bool(retry), xyz, residual, used,
     )
     return xyz, residual, used
 
@@ -342,7 +366,7 @@ def _normal_matrix(points, n, use, P, weight, M):
 
 
 @_kernel
-def _solve_point(points, n, use, P, use_eigh, scale, centre, out):
+def _solve_point(points, n, use, P, scale, centre, out):
     """Triangulate point ``n`` of ``points`` (C, N, 2) from the cameras ``use`` (C,) bool
     (each with a finite observation) into ``out`` (3,), with conditioned ``P`` (C, 3, 4)."""
     n_cams = points.shape[0]
@@ -352,48 +376,41 @@ def _solve_point(points, n, use, P, use_eigh, scale, centre, out):
     # First estimate, for the depths only: inhomogeneous (w = 1) normal equations.
     trace = M[0, 0] + M[1, 1] + M[2, 2] + M[3, 3]
     first = np.empty(4)
-    _solve_spd(M, -M[:3, 3], 3, 1e-12 * trace, first)
+    for j in range(3):
+        first[j] = -M[j, 3]
+    _solve_spd(M, first, 3, 1e-12 * trace, first)
     # Rows over the point's depth in each camera (Hartley & Sturm, one iteration).
     for c in range(n_cams):
         depth = abs(first[0] * P[c, 2, 0] + first[1] * P[c, 2, 1]
                     + first[2] * P[c, 2, 2] + P[c, 2, 3])
         weight[c] = 1.0 / max(depth, 1e-3)
     _normal_matrix(points, n, use, P, weight, M)
-    if use_eigh:
-        # The eigenvector of the smallest eigenvalue, by inverse iteration from the first
-        # estimate: the eigenvalue is far below the others (it is the squared image error),
-        # so each step multiplies the error by their ratio and two or three steps suffice.
-        v = np.empty(4)
-        y = np.empty(4)
-        v[:3] = first[:3]
-        v[3] = 1.0
-        v /= np.sqrt((v * v).sum())
-        trace = M[0, 0] + M[1, 1] + M[2, 2] + M[3, 3]
-        for _ in range(8):
-            _solve_spd(M, v, 4, 1e-12 * trace, y)
-            y /= np.sqrt((y * y).sum())
-            if y[3] * v[3] < 0:
-                y = -y
-            change = np.abs(y - v).max()
-            v[:] = y
-            if change < 1e-15:
-                break
-        homogeneous = v
-    else:
-        rows = np.zeros((2 * n_cams, 4))
-        for c in range(n_cams):
-            if use[c]:
-                for k in range(2):
-                    for j in range(4):
-                        rows[2 * c + k, j] = weight[c] * (points[c, n, k] * P[c, 2, j]
-                                                          - P[c, k, j])
-        homogeneous = np.linalg.svd(rows, full_matrices=False)[2][-1, :]
+    # The eigenvector of the smallest eigenvalue, by inverse iteration from the first
+    # estimate: the eigenvalue is far below the others (it is the squared image error),
+    # so each step multiplies the error by their ratio and two or three steps suffice.
+    v = np.empty(4)
+    y = np.empty(4)
+    v[:3] = first[:3]
+    v[3] = 1.0
+    trace = M[0, 0] + M[1, 1] + M[2, 2] + M[3, 3]
+    for _ in range(8):
+        _solve_spd(M, v, 4, 1e-12 * trace, y)
+        norm = np.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2] + y[3] * y[3])
+        if y[3] < 0:
+            norm = -norm
+        change = 0.0
+        for j in range(4):
+            y[j] /= norm
+            change = max(change, abs(y[j] - v[j]))
+            v[j] = y[j]
+        if change < 1e-15:
+            break
     for j in range(3):
-        out[j] = homogeneous[j] / homogeneous[3] * scale + centre[j]
+        out[j] = v[j] / v[3] * scale + centre[j]
 
 
 @_kernel
-def _triangulate_points(points, P, min_cameras, use_eigh, scale, centre, out):
+def _triangulate_points(points, P, min_cameras, scale, centre, out):
     """:func:`triangulate` for each point of ``points`` (C, N, 2) with conditioned
     ``P`` (C, 3, 4); writes ``out`` (N, 3), leaving NaN where too few cameras."""
     n_cams, n_points = points.shape[0], points.shape[1]
@@ -404,7 +421,7 @@ def _triangulate_points(points, P, min_cameras, use_eigh, scale, centre, out):
             use[c] = np.isfinite(points[c, n, 0]) and np.isfinite(points[c, n, 1])
             seen += use[c]
         if seen >= min_cameras:
-            _solve_point(points, n, use, P, use_eigh, scale, centre, out[n])
+            _solve_point(points, n, use, P, scale, centre, out[n])
 
 
 @_kernel
@@ -447,7 +464,7 @@ def _rms(R, t, K, dist, pixels, n, use, xyz):
 
 @_kernel
 def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, min_cameras,
-                         max_residual, retry, use_eigh, xyz, residual, used):
+                         max_residual, retry, xyz, residual, used):
     """:func:`triangulate_checked` into ``xyz`` (N, 3), ``residual`` (N,), ``used`` (N, C)."""
     n_cams, n_points = pixels.shape[0], pixels.shape[1]
     use = np.zeros(n_cams, dtype=np.bool_)
@@ -460,7 +477,7 @@ def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, mi
             seen += use[c]
         if seen < min_cameras:
             continue
-        _solve_point(normalised, n, use, P, use_eigh, scale, centre, point)
+        _solve_point(normalised, n, use, P, scale, centre, point)
         best = _rms(R, t, K, dist, pixels, n, use, point)
         xyz[n] = point
         used[n] = use
@@ -471,7 +488,7 @@ def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, mi
                     continue
                 trial[:] = use
                 trial[left_out] = False
-                _solve_point(normalised, n, trial, P, use_eigh, scale, centre, point)
+                _solve_point(normalised, n, trial, P, scale, centre, point)
                 error = _rms(R, t, K, dist, pixels, n, trial, point)
                 if error < best:
                     best = error
