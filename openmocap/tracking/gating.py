@@ -64,24 +64,57 @@ def _solve_contested(
     cost: np.ndarray, contested: np.ndarray, miss: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """The exact assignment of the contested rows of ``cost`` (inf outside the gate)."""
-    sub = cost[contested]
-    cols = np.flatnonzero(np.isfinite(sub).any(axis=0))
-    sub = sub[:, cols]
-    inside = np.isfinite(sub)
-    k = len(contested)
-    # A forbidden pair costs more than any feasible set of pairs and misses.
-    finite = np.where(inside, sub, 0.0)
-    forbidden = (finite.sum() + (0.0 if miss is None else miss * k) + 1.0) * (k + 1)
-    full = np.where(inside, sub, forbidden)
-    if miss is not None:
-        unmatched = np.full((k, k), forbidden)
-        unmatched[np.arange(k), np.arange(k)] = miss
-        full = np.concatenate([full, unmatched], axis=1)
+    full, cols, forbidden = _contested_problem(
+        cost, contested, miss is not None, 0.0 if miss is None else float(miss)
+    )
     r, c = linear_sum_assignment(full)
-    real = c < len(cols)
-    r, c = r[real], c[real]
-    keep = inside[r, c]
-    return contested[r[keep]], cols[c[keep]]
+    return _feasible(full, forbidden, r, c, contested, cols)
+
+
+@njit(cache=True, nogil=True)
+def _contested_problem(cost, contested, with_miss, miss):
+    """The contested rows' cost matrix for ``linear_sum_assignment``: their candidate
+    columns, then (``with_miss``) one "unmatched" column per row at the cost ``miss``; a
+    forbidden pair costs more than any feasible set of pairs and misses. Returns (matrix,
+    the candidate columns' indices in ``cost``, the forbidden cost)."""
+    k, n = contested.shape[0], cost.shape[1]
+    wanted = np.zeros(n, dtype=np.bool_)
+    total = 1.0
+    for a in range(k):
+        for j in range(n):
+            value = cost[contested[a], j]
+            if np.isfinite(value):
+                wanted[j] = True
+                total += value
+    cols = np.flatnonzero(wanted)
+    m = cols.shape[0]
+    if with_miss:
+        total += miss * k
+    forbidden = total * (k + 1)
+    full = np.full((k, m + (k if with_miss else 0)), forbidden)
+    for a in range(k):
+        for b in range(m):
+            value = cost[contested[a], cols[b]]
+            if np.isfinite(value):
+                full[a, b] = value
+        if with_miss:
+            full[a, m + a] = miss
+    return full, cols, forbidden
+
+
+@njit(cache=True, nogil=True)
+def _feasible(full, forbidden, r, c, contested, cols):
+    """The solver's pairs that are real candidates: (rows, columns) of the original problem."""
+    m = cols.shape[0]
+    rows = np.empty(r.shape[0], dtype=np.intp)
+    out = np.empty(r.shape[0], dtype=np.intp)
+    k = 0
+    for i in range(r.shape[0]):
+        if c[i] < m and full[r[i], c[i]] < forbidden:
+            rows[k] = contested[r[i]]
+            out[k] = cols[c[i]]
+            k += 1
+    return rows[:k], out[:k]
 
 
 @njit(cache=True, nogil=True)
