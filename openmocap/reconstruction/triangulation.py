@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -83,10 +84,15 @@ class CameraArrays:
     def __len__(self) -> int:
         return len(self.R)
 
-    @property
+    @cached_property
     def extrinsics(self) -> np.ndarray:
         """(C, 3, 4) ``[R | t]`` of every camera."""
         return np.concatenate([self.R, self.t[:, :, None]], axis=2)
+
+    @cached_property
+    def conditioned(self) -> tuple[np.ndarray, float, np.ndarray]:
+        """(P (C, 3, 4), scale, centre (3,)): see :func:`_conditioned`."""
+        return _conditioned(self.extrinsics)
 
 
 Rig = Calibration | Sequence[CameraModel] | CameraArrays
@@ -310,7 +316,7 @@ def triangulate_checked(
     residual = np.full(n_points, np.nan)
     used = np.zeros((n_points, len(rig)), dtype=bool)
     normalised = undistort_points(rig, pixels)
-    P, scale, centre = _conditioned(rig.extrinsics)
+    P, scale, centre = rig.conditioned
     _triangulate_checked(
         rig.R, rig.t, rig.K, rig.dist, P, scale, centre, pixels, normalised,
         max(int(min_cameras), 2), float(max_residual_px), bool(retry), xyz, residual, used,
