@@ -6,8 +6,10 @@ Prints, from one run on one rendered take:
 - camera-frames per second with decoding counted apart: the same frames,
   decoded beforehand, fed through the same Core (goal >= 4,000);
 - per-stage seconds per camera-frame;
-- peak resident memory of `openmocap process` on a short and a 4x longer
-  take (it must not grow with the take's length).
+- resident memory every 1,000 frames of a 10,000-frame take (the rendered
+  frames played back and forth) and peak resident memory of `openmocap
+  process` on a short and a 4x longer take: neither may grow with the take's
+  length.
 
 The motion is ``../shared/data/opensim/test_walking.trc`` (40 markers) when that folder is
 beside the repository, else the packaged 28-marker walk (printed).
@@ -59,6 +61,55 @@ class DecodedCamera(Camera):
         return self.frames[self._next - 1]
 
 
+class PingPongCamera(Camera):
+    """A decoded camera played forwards, backwards, forwards... for ``n_frames`` frames:
+    an arbitrarily long take whose markers move continuously."""
+
+    def __init__(self, source: DecodedCamera, n_frames: int) -> None:
+        self.name, self.size, self.rate = source.name, source.size, source.rate
+        self.frames, self.n_frames, self._next = source.frames, n_frames, 0
+
+    def open(self) -> None:
+        self._next = 0
+
+    def grab(self) -> Frame | None:
+        if self._next >= self.n_frames:
+            return None
+        period = 2 * (len(self.frames) - 1)
+        phase = self._next % period
+        image = self.frames[phase if phase < len(self.frames) else period - phase].image
+        self._next += 1
+        return Frame(self.name, self._next - 1, (self._next - 1) / self.rate, image)
+
+
+def resident_mb() -> float:
+    """This process's resident memory now, MB (Linux)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def memory_growth(take_path: Path, decoded: list[DecodedCamera], out: Path, mode: str,
+                  n_frames: int) -> dict[int, float]:
+    """Resident MB every 1,000 frames while processing an ``n_frames`` ping-pong take."""
+    take = open_take(take_path)
+    calibration = load_calibration(take.calibration_path)
+    settings = Settings()
+    settings.reconstruction.mode = mode
+    cameras = [PingPongCamera(d, n_frames) for d in decoded]
+    core = Core(cameras, calibration, read_labels(take.labels_path), settings)
+    writer = TRCWriter(out, core.names, take.rate, calibration.units)
+    samples: dict[int, float] = {}
+
+    def sample(i: int, markers, views) -> None:
+        if (i + 1) % 1000 == 0:
+            samples[i + 1] = resident_mb()
+
+    core.run([writer], on_frame=sample)
+    return samples
+
+
 def run_core(take_path: Path, cameras: list[Camera], out: Path, mode: str):
     take = open_take(take_path)
     calibration = load_calibration(take.calibration_path)
@@ -86,6 +137,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=800)
     parser.add_argument("--mode", choices=["tracks", "labelled"], default="tracks",
                         help="reconstruction.mode (default: tracks, as `openmocap process`)")
+    parser.add_argument("--long-frames", type=int, default=10_000,
+                        help="length of the in-process take for the memory-growth figure")
     parser.add_argument("--motion", type=Path, default=FORTY_MARKERS,
                         help="BVH/C3D/TRC to render (default: OpenSim's 40-marker walk)")
     args = parser.parse_args()
@@ -120,9 +173,15 @@ def main() -> None:
                for k in ("detect", "track", "reconstruct", "write")}
         print("per camera-frame, us: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
               + " (reconstruct and write are per rig frame / cameras)")
+        samples = memory_growth(take_path, decoded, out, args.mode, args.long_frames)
+        first, last = min(samples), max(samples)
+        print(f"resident memory over a {args.long_frames}-frame take (the frames played back and "
+              f"forth): {samples[first]:.0f} MB at frame {first}, {samples[last]:.0f} MB at frame "
+              f"{last} ({(samples[last] - samples[first]) / (last - first) * 1000:+.1f} MB per "
+              "1000 frames)")
         del decoded
 
-        short, long_ = max(args.frames // 4, 25), args.frames
+        short, long_ = max(summary.frames // 4, 25), summary.frames
         rss = [peak_rss_mb(take_path, n, out) for n in (short, long_)]
         print(f"peak memory of `openmocap process`: {rss[0]:.0f} MB for {short} frames, "
               f"{rss[1]:.0f} MB for {long_} frames (ratio {rss[1] / rss[0]:.2f})")
