@@ -35,20 +35,24 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from openmocap.calibration.camera import Calibration
 from openmocap.cameras.base import Camera
-from openmocap.core import Core
 from openmocap.errors import InputError
-from openmocap.labels.labels_file import Labels, read_labels, write_labels
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
 from openmocap.types import CameraView, Frame, Markers3D, POIs
+
+# The capture pipeline (openmocap.core, with numba and scipy) is imported by the worker thread
+# when it starts, so that the window can show before it is loaded.
+if TYPE_CHECKING:
+    from openmocap.core import Core
+    from openmocap.labels.labels_file import Labels
 
 _MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 KEEP_FRAMES = 64
@@ -61,6 +65,9 @@ LIVE_SETTINGS = {("detection", "threshold"), ("detection", "min_area_pct"),
                  ("detection", "max_area_pct"), ("detection", "centroid"),
                  ("tracking", "alpha"), ("tracking", "beta")}
 """Settings the detector and tracker read every frame; the others need a new core run."""
+WARM_UP_FRAMES = 60
+"""Frames the pipeline processes offline before the first live frame (see
+:meth:`Session._warm_up`)."""
 WAIT_S = 10.0
 """Longest a request waits for the worker before giving up."""
 
@@ -158,11 +165,16 @@ class LiveCamera(Camera):
     def fps(self, window: float = 1.0) -> float:
         """Frames delivered per second over the last ``window`` seconds (0 when idle)."""
         now = time.perf_counter()
-        times = [t for t in list(self._grabs) if now - t <= window]
-        if len(times) < 2:
+        grabs = self._grabs.copy()
+        count, first = 0, now
+        for t in reversed(grabs):
+            if now - t > window:
+                break
+            count, first = count + 1, t
+        if count < 2:
             return 0.0
-        span = max(times[-1] - times[0], now - times[0])
-        return (len(times) - 1) / span if span > 0 else 0.0
+        span = max(grabs[-1] - first, now - first)
+        return (count - 1) / span if span > 0 else 0.0
 
 
 class _Recording(MarkerWriter):
@@ -357,6 +369,8 @@ class Session:
     labels : first-frame labels to start with.
     rig : the synthetic rig the cameras film (lets the calibration dialog
         swap in a waved wand); None for real cameras.
+    warm_up : before the first live frame, run the pipeline offline on a few
+        synthetic frames (see :meth:`_warm_up`; the application does).
 
     Every public method is safe to call from any one thread (the GUI's) while
     the worker runs; errors in the worker become :meth:`messages`.
@@ -374,6 +388,7 @@ class Session:
         labels: Labels | None = None,
         rig: Any = None,
         output_folder: str | Path | None = None,
+        warm_up: bool = False,
     ) -> None:
         if not cameras:
             raise InputError("cameras", "the session needs at least one camera")
@@ -415,6 +430,9 @@ class Session:
         self._wand_pois: list[list[np.ndarray]] | None = None
         self._wand_found: tuple[list[np.ndarray], list[np.ndarray]] | None = None
         self._wand_collecting = False
+        self._bones_cache: tuple[tuple[int, tuple[str, ...]], list[tuple[int, int]]] | None = None
+        self._preparing: str | None = None
+        self.warm_up = warm_up
         if labels:
             self._set_labels(labels)
 
@@ -425,6 +443,7 @@ class Session:
         """Open the cameras and start capturing (in a worker thread)."""
         if self._worker is not None:
             return
+        self._preparing = "opening the cameras"
         self._worker = threading.Thread(target=self._work, name="session", daemon=True)
         self._worker.start()
 
@@ -451,6 +470,12 @@ class Session:
     def running(self) -> bool:
         """The worker is alive (capturing or paused)."""
         return self._worker is not None and self._worker.is_alive()
+
+    @property
+    def preparing(self) -> str | None:
+        """What the worker is doing before the first frame (e.g. compiling the detectors on
+        a first start), None once frames flow."""
+        return self._preparing if self.running and not self._paused else None
 
     @property
     def cameras(self) -> list[LiveCamera]:
@@ -588,6 +613,8 @@ class Session:
             raise InputError(path, "nothing is labelled yet")
         ordered = {cam: {n: labels[cam][n] for n in self._order if n in labels[cam]}
                    for cam in labels}
+        from openmocap.labels.labels_file import write_labels
+
         try:
             write_labels(path, ordered)
         except OSError as err:
@@ -596,6 +623,8 @@ class Session:
 
     def load_labels(self, path: str | Path) -> Labels:
         """Use a labels file's clicks, bound to the POIs of the frame capture resumes with."""
+        from openmocap.labels.labels_file import read_labels
+
         labels = read_labels(path)
         unknown = [cam for cam in labels if cam not in [c.name for c in self._cameras]]
         if unknown:
@@ -826,8 +855,12 @@ class Session:
     # ----------------------------------------------------------------------------------------
     # What the preview shows
 
-    def snapshot(self, images: bool = True) -> Snapshot | None:
-        """The newest processed frame (the frozen one when paused); None before the first."""
+    def snapshot(self, images: bool = True, cameras: list[str] | None = None
+                 ) -> Snapshot | None:
+        """The newest processed frame (the frozen one when paused); None before the first.
+
+        ``cameras``: the cameras to describe (default: all; ``[]`` for the markers alone).
+        """
         with self._lock:
             paused = self._paused
             latest = self._frozen if paused else None
@@ -835,7 +868,7 @@ class Session:
                 core = self._core
                 latest = (core.latest if core is not None else None) or self._last
             clicks = {cam: dict(t) for cam, t in self._clicks.items()} if paused else None
-            cameras = list(self._cameras)
+            described = [c for c in self._cameras if cameras is None or c.name in cameras]
             order = list(self._order)
         if latest is None:
             return None
@@ -844,7 +877,7 @@ class Session:
         by_name = {v.camera: v for v in views}
         tracking = self.settings.tracking
         states = []
-        for cam in cameras:
+        for cam in described:
             view = by_name.get(cam.name)
             if view is None:
                 continue
@@ -864,9 +897,18 @@ class Session:
                 cam.name, cam.size, view.index, cam.image(view.index) if images else None,
                 view.pois, names, xy, measured, gates, cam.fps(),
             ))
-        bones = bones_between(self.skeleton, shown.names) if shown is not None else []
+        bones = self._bones(shown.names) if shown is not None else []
         return Snapshot(views[0].index if views else -1, states, shown, bones, paused,
                         self.recording)
+
+    def _bones(self, names: list[str]) -> list[tuple[int, int]]:
+        """:func:`bones_between` the skeleton's joints, for the markers ``names`` (kept for
+        the next frame, whose names are nearly always the same)."""
+        key = (id(self.skeleton), tuple(names))
+        cached = self._bones_cache
+        if cached is None or cached[0] != key:
+            cached = self._bones_cache = (key, bones_between(self.skeleton, names))
+        return list(cached[1])
 
     def _projected(self, camera: str, markers: Markers3D | None
                    ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
@@ -1073,6 +1115,8 @@ class Session:
                 except BaseException as err:
                     cam.lost = err
             self._drop_lost("could not be opened")
+            if self.warm_up:
+                self._warm_up()
             while True:
                 with self._cond:
                     self._adopt_pending(opened)
@@ -1101,6 +1145,42 @@ class Session:
                 self._idle = True
                 self._core = None
                 self._cond.notify_all()
+
+    def _warm_up(self) -> None:
+        """Run the pipeline offline on :data:`WARM_UP_FRAMES` frames of a synthetic rig (the
+        session's own, if it films one) before the first live frame, so that the kernels it
+        compiles on a first start (and loads from numba's cache on the next) are ready before
+        the cameras' frames count, instead of stalling the capture on the first frames that
+        need each one. Errors are left for the live run to report."""
+        self._preparing = "preparing the detectors and trackers (compiled on the first start)"
+        from openmocap.cameras.synthetic import SyntheticCamera, synthetic_rig_cameras
+        from openmocap.core import Core
+        from openmocap.synthetic.take import first_frame_labels
+
+        try:
+            sources = [c.camera for c in self._cameras]
+            if sources and all(isinstance(c, SyntheticCamera) for c in sources):
+                cameras = [SyntheticCamera(c.scene.calibration.cameras[c.scene_index],
+                                           rate=c.rate, realtime=False, loop=False,
+                                           n_frames=WARM_UP_FRAMES, scene=c.scene,
+                                           scene_index=c.scene_index) for c in sources]
+                calibration = sources[0].scene.calibration.subset([c.name for c in cameras])
+                scene = sources[0].scene
+            else:
+                cameras, calibration = synthetic_rig_cameras(
+                    2, realtime=False, loop=False, n_frames=WARM_UP_FRAMES, clutter=False)
+                scene = cameras[0].scene
+            labels = {cam: table for cam, table in first_frame_labels(scene).items()
+                      if cam in [c.name for c in cameras]}
+            settings = Settings.from_dict(self.settings.to_dict())
+            core = Core(cameras, calibration, labels, settings)
+
+            def on_frame(i: int, markers: Markers3D, views: list[CameraView]) -> None:
+                if self._closing:
+                    core.stop()
+            core.run([], on_frame)
+        except Exception:  # the live run meets the same problem and reports it
+            pass
 
     def _adopt_pending(self, opened: list[LiveCamera]) -> None:
         """Switch to cameras asked for by :meth:`replace_cameras` or :meth:`set_calibration`."""
@@ -1159,6 +1239,10 @@ class Session:
 
     def _segment(self) -> None:
         """One core run, from the frame after the last processed, until a restart or an error."""
+        if self._last is None:
+            self._preparing = "starting the cameras"
+        from openmocap.core import Core
+
         with self._lock:
             start = self._last_index + 1
             for cam in self._cameras:
@@ -1233,6 +1317,7 @@ class Session:
         """In the capture thread, after each frame: keep what the preview and the
         calibration need (cheap: references and small copies)."""
         self._last = (markers, views)
+        self._preparing = None
         self._last_index = views[0].index
         rec = self._recording
         if rec is not None and rec.first_index is None and rec.frames:

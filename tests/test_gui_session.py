@@ -354,3 +354,31 @@ def test_the_tracks_mode_names_3d_tracks_from_labels(tmp_path: Path) -> None:
         done = session.stop_recording()
         table = read_trc(out)
         assert table.n_frames == done.frames and set(named) <= set(table.names)
+
+
+def test_a_warmed_up_session_says_it_is_preparing_until_frames_flow() -> None:
+    session = synthetic_session(2, settings=labelled_mode(), warm_up=True)
+    assert session.preparing is None  # not started
+    with session:
+        assert session.snapshot() is None and session.preparing is not None
+        frames_after(session, 3)
+        assert session.preparing is None
+        markers_only = session.snapshot(images=False, cameras=[])
+        assert markers_only.cameras == [] and markers_only.markers is not None
+        one = session.snapshot(cameras=["cam1"])
+        assert [c.name for c in one.cameras] == ["cam1"] and one.cameras[0].image is not None
+
+
+def test_live_synthetic_cameras_render_the_scene_on_every_loop() -> None:
+    """The live cameras keep each frame's marker light: the images stay the scene's."""
+    from openmocap.cameras.synthetic import synthetic_rig_cameras
+
+    cameras, _ = synthetic_rig_cameras(2, realtime=False, n_frames=4)
+    camera = cameras[1]
+    camera.open()
+    grabbed = [camera.grab().image for _ in range(8)]  # two loops: kept light the second time
+    rng = np.random.default_rng([0, 1, 2])  # the camera's noise seed
+    expected = [camera.scene.render(1, i % 4, rng) for i in range(8)]
+    assert all(np.array_equal(a, b) for a, b in zip(grabbed, expected, strict=True))
+    assert not np.array_equal(grabbed[0], grabbed[4])  # the noise differs
+    assert len(camera._light) == 4

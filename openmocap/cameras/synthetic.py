@@ -10,9 +10,13 @@ import numpy as np
 from openmocap.calibration.camera import Calibration, CameraModel
 from openmocap.cameras.base import Camera
 from openmocap.motion.sources import Motion
-from openmocap.synthetic.render import Clutter, RenderStyle
+from openmocap.synthetic.render import Clutter, RenderStyle, pixel_light, render_light
 from openmocap.synthetic.scene import Scene, build_scene, mark_clutter, observe, prepare_motion
 from openmocap.types import Frame, MarkerTable
+
+LIGHT_CACHE_BYTES = 24_000_000
+"""Most memory one camera spends keeping its frames' marker light (see :meth:`SyntheticCamera.
+grab`); a motion too long for it has its later frames' light computed on every loop."""
 
 
 class SyntheticCamera(Camera):
@@ -33,6 +37,9 @@ class SyntheticCamera(Camera):
 
     Frame ``index`` counts from 0 since :meth:`open` and its ``timestamp`` is
     ``index / rate``; frame ``index`` shows motion frame ``index % n_frames``.
+    Each motion frame's marker light is computed once and kept (up to
+    :data:`LIGHT_CACHE_BYTES`), so a looping camera renders its later loops
+    several times faster; the images are the scene's (:meth:`Scene.render`) all the same.
     """
 
     def __init__(
@@ -72,6 +79,13 @@ class SyntheticCamera(Camera):
         self._index = 0
         self._start: float | None = None
         self._rng = np.random.default_rng([seed, scene_index, 2])
+        self._light: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._light_bytes = 0
+
+    @property
+    def scene_index(self) -> int:
+        """This camera's index in :attr:`scene`."""
+        return self._k
 
     def open(self) -> None:
         self._index = 0
@@ -96,9 +110,27 @@ class SyntheticCamera(Camera):
             wait = self._start + i / self.rate - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-        image = self.scene.render(self._k, i % self.n_frames, self._rng)
+        image = self._render(i % self.n_frames)
         self._index += 1
         return Frame(self.name, i, i / self.rate, image)
+
+    def _render(self, frame: int) -> np.ndarray:
+        """(height, width) uint8 image of motion frame ``frame``: ``Scene.render``'s, from
+        the frame's marker light kept since the last loop."""
+        scene = self.scene
+        light = self._light.get(frame)
+        if light is None:
+            views = scene.views
+            drawn = views.drawn[self._k, frame]
+            light = pixel_light(self.size, views.pixels[self._k, frame, drawn],
+                                views.radius[self._k, frame, drawn], scene.style)
+            light = (light[0].astype(np.int32), light[1])
+            size = light[0].nbytes + light[1].nbytes
+            if self._light_bytes + size <= LIGHT_CACHE_BYTES:
+                self._light[frame] = light
+                self._light_bytes += size
+        clutter = None if scene.clutter is None else scene.clutter[self._k]
+        return render_light(self.size, light[0], light[1], self._rng, scene.style, clutter)
 
 
 def synthetic_rig_cameras(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from openmocap.session import Message, Session, synthetic_session
@@ -29,19 +31,29 @@ def default_session() -> tuple[Session, list[Message]]:
     """The attached V100 cameras if any (with ``calibration.toml`` from the current folder),
     else the synthetic rig; and what to tell the user about the choice."""
     notes: list[Message] = []
-    try:
-        from openmocap.cameras.v100 import open_v100_cameras
+    found: list = []
 
-        cameras = open_v100_cameras()
-    except Exception:  # no driver, no USB backend, no camera: the synthetic rig
-        cameras = []
+    def probe() -> None:
+        try:
+            from openmocap.cameras.v100 import open_v100_cameras
+
+            found.extend(open_v100_cameras())
+        except Exception:  # no driver, no USB backend, no camera: the synthetic rig
+            pass
+    # The probe (it loads the detection code) and the synthetic rig (built in case no camera
+    # answers) take a second or so each: at once.
+    thread = threading.Thread(target=probe, name="probe-v100", daemon=True)
+    thread.start()
+    synthetic = synthetic_session(settings=default_settings(), warm_up=True)
+    thread.join()
+    cameras = found
     if cameras:
         from openmocap.calibration.io import load_calibration
 
         path = Path.cwd() / "calibration.toml"
         try:
             calibration = load_calibration(path)
-            session = Session(cameras, calibration, default_settings())
+            session = Session(cameras, calibration, default_settings(), warm_up=True)
             session.calibration_source = str(path)
             return session, [Message("info", f"{len(cameras)} V100 cameras, calibration {path}")]
         except Exception as err:
@@ -49,7 +61,7 @@ def default_session() -> tuple[Session, list[Message]]:
                 camera.close()
             notes.append(Message("warning", f"{len(cameras)} V100 cameras found, but no usable "
                                  f"calibration ({err}): running on the synthetic rig"))
-    session = synthetic_session(settings=default_settings())
+    session = synthetic
     notes.append(Message("info", "No camera attached: running on the synthetic rig (4 cameras "
                          "filming the packaged walk, its markers labelled). Pause and click a "
                          "POI to label it; Ctrl+R records."))
@@ -62,8 +74,29 @@ def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def create_app(session: Session | None = None, argv: list[str] | None = None):
-    """(QApplication, started MainWindow) on ``session`` (default: :func:`default_session`)."""
+def create_app(session: Session | Callable[[], Session] | None = None,
+               argv: list[str] | None = None):
+    """(QApplication, started MainWindow) on ``session``: a Session, a function that makes one,
+    or None (:func:`default_session`). A session still to be made is made in a background
+    thread while Qt loads."""
+    notes: list[Message] = []
+    made: dict = {}
+    maker = None
+    if session is None:
+        maker = default_session
+    elif not isinstance(session, Session):
+        factory = session
+        maker = lambda: (factory(), [])  # noqa: E731
+    thread = None
+    if maker is not None:
+        def make() -> None:
+            try:
+                made["result"] = maker()
+            except BaseException as err:  # raised again in the calling thread
+                made["error"] = err
+        thread = threading.Thread(target=make, name="make-session", daemon=True)
+        thread.start()
+
     import pyqtgraph as pg
     from PySide6 import QtWidgets
 
@@ -76,9 +109,11 @@ def create_app(session: Session | None = None, argv: list[str] | None = None):
     app.setApplicationName("OpenMoCap")
     app.setOrganizationName("OpenMoCap")
     pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
-    notes: list[Message] = []
-    if session is None:
-        session, notes = default_session()
+    if thread is not None:
+        thread.join()
+        if "error" in made:
+            raise made["error"]
+        session, notes = made["result"]
     window = MainWindow(session)
     window.show()
     for note in notes:

@@ -22,7 +22,7 @@ POI_RADIUS_PX = 6.0
 """Radius of the POI rings on screen, whatever the zoom."""
 
 
-def _pen(colour: QtGui.QColor, width: float = 1.5,
+def _pen(colour: QtGui.QColor, width: float = 1.0,
          style: QtCore.Qt.PenStyle = QtCore.Qt.PenStyle.SolidLine) -> QtGui.QPen:
     pen = QtGui.QPen(colour, width, style)
     pen.setCosmetic(True)
@@ -43,11 +43,12 @@ class Overlay(pg.GraphicsObject):
         self.highlight: tuple[float, float] | None = None
         self.font = QtGui.QFont("Sans", 8)
         self._texts: dict[str, QtGui.QStaticText] = {}
+        # One-pixel solid pens: Qt's fast path for outlines (wider or dashed ones are
+        # stroked, several times slower).
         self.pens = {
-            "poi": _pen(POI_COLOUR), "label": _pen(LABEL_COLOUR, 2.0),
-            "coast": _pen(COAST_COLOUR, 1.0, QtCore.Qt.PenStyle.DashLine),
-            "gate": _pen(GATE_COLOUR, 1.0), "highlight": _pen(HIGHLIGHT_COLOUR, 3.0),
-            "text": _pen(TEXT_COLOUR),
+            "poi": _pen(POI_COLOUR), "label": _pen(LABEL_COLOUR),
+            "coast": _pen(COAST_COLOUR), "gate": _pen(GATE_COLOUR),
+            "highlight": _pen(HIGHLIGHT_COLOUR, 3.0), "text": _pen(TEXT_COLOUR),
         }
 
     def _text(self, name: str) -> QtGui.QStaticText:
@@ -76,48 +77,60 @@ class Overlay(pg.GraphicsObject):
             return
         transform = painter.transform()
         scale = max(abs(transform.m11()), 1e-6)  # screen px per image px
-        point = QtCore.QPointF
         painter.setBrush(QtCore.Qt.BrushStyle.NoBrush)
         xy, measured = state.xy, state.measured
-        if len(xy):
-            painter.setPen(self.pens["gate"])
-            for (x, y), g in zip(xy.tolist(), state.gates.tolist(), strict=True):
-                if g > 0:
-                    painter.drawEllipse(point(x, y), g, g)
         r = POI_RADIUS_PX / scale
-        painter.setPen(self.pens["poi"])
-        for x, y in state.pois.xy.tolist():
-            painter.drawEllipse(point(x, y), r, r)
-        painter.setPen(self.pens["label"])
-        for (x, y), m in zip(xy.tolist(), measured.tolist(), strict=True):
-            if m:
-                painter.drawEllipse(point(x, y), 1.25 * r, 1.25 * r)
-        painter.setPen(self.pens["coast"])
-        for (x, y), m in zip(xy.tolist(), measured.tolist(), strict=True):
-            if not m:
-                painter.drawEllipse(point(x, y), 1.25 * r, 1.25 * r)
+        # Every ring of a kind is one path, drawn in one call.
+        rings = [("gate", xy[state.gates > 0], state.gates[state.gates > 0]),
+                 ("poi", state.pois.xy, np.full(len(state.pois), r)),
+                 ("label", xy[measured], np.full(int(measured.sum()), 1.25 * r)),
+                 ("coast", xy[~measured], np.full(int((~measured).sum()), 1.25 * r))]
         if self.highlight is not None:
-            painter.setPen(self.pens["highlight"])
-            painter.drawEllipse(point(*self.highlight), 2 * r, 2 * r)
+            rings.append(("highlight", np.array([self.highlight], dtype=np.float64),
+                          np.array([2 * r])))
+        for pen, centres, radii in rings:
+            if len(centres):
+                painter.setPen(self.pens[pen])
+                painter.drawPath(_rings_path(centres, radii))
         if state.labels:
             # Names in screen pixels, so that they keep their size when zooming.
+            point = QtCore.QPointF
+            t = transform
+            affine = np.array([[t.m11(), t.m12()], [t.m21(), t.m22()]])
+            at = xy @ affine + np.array([t.dx(), t.dy()])
             painter.save()
             painter.resetTransform()
             painter.setFont(self.font)
             painter.setPen(self.pens["text"])
-            for name, (x, y) in zip(state.labels, xy.tolist(), strict=True):
-                at = transform.map(point(x, y))
-                painter.drawStaticText(point(at.x() + POI_RADIUS_PX + 2, at.y() - 14),
-                                       self._text(name))
+            for name, (x, y) in zip(state.labels, at.tolist(), strict=True):
+                painter.drawStaticText(point(x + POI_RADIUS_PX + 2, y - 14), self._text(name))
             painter.restore()
+
+
+_RING = np.exp(2j * np.pi * np.arange(25) / 24)
+"""A circle as a closed polygon of 24 sides (the first vertex repeated)."""
+
+
+def _rings_path(centres: np.ndarray, radii: np.ndarray) -> QtGui.QPainterPath:
+    """One path of circles, centres (n, 2) and radii (n,) in item coordinates."""
+    points = centres[:, 0:1] + 1j * centres[:, 1:2] + radii[:, None] * _RING
+    connect = np.ones(points.shape, dtype=bool)
+    connect[:, -1] = False  # no segment from one circle to the next
+    return pg.arrayToQPath(points.real.ravel(), points.imag.ravel(), connect.ravel(),
+                           finiteCheck=False)
 
 
 def _shrink(image: np.ndarray, step: int) -> np.ndarray:
     """(h, w) uint8 -> (h // step, w // step), each pixel the brightest of its block, so that
     a marker one pixel across still shows."""
     h, w = image.shape
-    h, w = h - h % step, w - w % step
-    return image[:h, :w].reshape(h // step, step, w // step, step).max(axis=(1, 3))
+    rows = image[: h - h % step : step]
+    for k in range(1, step):
+        rows = np.maximum(rows, image[k : h - h % step : step])
+    out = rows[:, : w - w % step : step]
+    for k in range(1, step):
+        out = np.maximum(out, rows[:, k : w - w % step : step])
+    return np.ascontiguousarray(out)
 
 
 class CameraWindow(QtWidgets.QWidget):

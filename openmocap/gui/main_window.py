@@ -18,12 +18,12 @@ from openmocap.gui.camera_window import CameraWindow
 from openmocap.gui.label_dialog import LabelDialog
 from openmocap.gui.parameters import ParametersPanel
 from openmocap.gui.preview3d import Preview3D
-from openmocap.session import PICK_PX, Job, Message, Session
+from openmocap.session import PICK_PX, Job, Message, Session, Snapshot
 
 DISPLAY_HZ = 30.0
 """The 3D preview redraws at most this often (capture runs at the cameras' full rate)."""
-CAMERA_HZ = 20.0
-"""Each camera window redraws at most this often (staggered, not all in one tick)."""
+CAMERA_HZ = 15.0
+"""Each camera window redraws at most this often (in turn, not all in one tick)."""
 STATUS_MS = 250
 MESSAGE_COLOURS = {"error": ("#5a1515", "#ffd6d6"), "warning": ("#5a4a10", "#fff2c0"),
                    "info": ("#15401f", "#d6ffdf")}
@@ -91,34 +91,45 @@ class MainWindow(QtWidgets.QMainWindow):
 
         self.camera_windows: dict[str, CameraWindow] = {}
         self._subwindows: dict[str, QtWidgets.QMdiSubWindow] = {}
-        self.preview = Preview3D(session.calibration) if opengl else None
+        # The 3D preview (and the OpenGL it loads, a second or so) is added once the window
+        # is on screen (see _add_preview).
+        self.preview: Preview3D | None = None
         self.preview_window: QtWidgets.QMdiSubWindow | None = None
+        self._opengl = opengl
+        self._closed = False
         self.label_dialog: LabelDialog | None = None
         self._resume_after_label = False
         self._labelling: tuple[str, tuple[float, float]] | None = None
         self.jobs: list[tuple[Job, QtWidgets.QProgressDialog | None, str]] = []
         self.calibration_dialog = None
-        self._last_index = -2
         self._status_labels: dict[str, QtWidgets.QLabel] = {}
         self.display_count = 0
         self.camera_period = 1.0 / camera_hz
-        self._due: dict[str, float] = {}
+        self._shown: dict[str, tuple[int, bool]] = {}
+        self._preview_shown: tuple[int, bool, int] | None = None
+        self._turn = 0
 
         self._build_actions()
         self._build_menus()
         self._build_toolbar()
         self._build_parameters()
         self._sync_camera_windows()
-        if self.preview is not None:
-            self.preview_window = self.mdi.addSubWindow(self.preview)
-            self.preview_window.setWindowTitle("3D preview")
-            self.preview_window.setObjectName("preview_window")
         self.arrange()
+        if opengl:
+            self.installEventFilter(self)
+            QtCore.QTimer.singleShot(1000, self._add_preview)  # should no paint come
 
+        # The 3D preview and the camera windows draw on timers of their own: the preview at
+        # display_hz, one camera window per tick of the other, in turn, so that each redraws at
+        # camera_hz and no tick draws them all at once.
         self.display_timer = QtCore.QTimer(self)
         self.display_timer.setInterval(int(round(1000.0 / display_hz)))
         self.display_timer.setTimerType(QtCore.Qt.TimerType.PreciseTimer)
-        self.display_timer.timeout.connect(self.refresh_display)
+        self.display_timer.timeout.connect(self.refresh_preview)
+        self.camera_timer = QtCore.QTimer(self)
+        self.camera_timer.setTimerType(QtCore.Qt.TimerType.PreciseTimer)
+        self.camera_timer.timeout.connect(self.refresh_next_camera)
+        self._set_camera_interval()
         self.status_timer = QtCore.QTimer(self)
         self.status_timer.setInterval(STATUS_MS)
         self.status_timer.timeout.connect(self.refresh_status)
@@ -258,13 +269,32 @@ class MainWindow(QtWidgets.QMainWindow):
             self.statusBar().addPermanentWidget(label)
             self._status_labels[cam.name] = label
 
+    def eventFilter(self, watched: QtCore.QObject, event: QtCore.QEvent) -> bool:  # noqa: N802
+        if watched is self and event.type() == QtCore.QEvent.Type.Paint:
+            self.removeEventFilter(self)
+            QtCore.QTimer.singleShot(0, self._add_preview)
+        return False
+
+    def _add_preview(self) -> None:
+        """Open the 3D preview's window (once)."""
+        if self.preview is not None or not self._opengl or self._closed:
+            return
+        self.preview = Preview3D(self.session.calibration)
+        self.preview_window = self.mdi.addSubWindow(self.preview)
+        self.preview_window.setWindowTitle("3D preview")
+        self.preview_window.setObjectName("preview_window")
+        self.arrange()
+        snapshot = self.session.snapshot(images=False, cameras=[])
+        if snapshot is not None:
+            self._show_preview(snapshot, force=True)
+
     def arrange(self) -> None:
         """Cameras in a grid on the left, the 3D preview on the right."""
         area = self.mdi.viewport().size()
         if area.width() < 100:
             area = QtCore.QSize(self.width(), self.height() - 120)
         windows = list(self._subwindows.values())
-        left = int(area.width() * (0.55 if self.preview_window else 1.0))
+        left = int(area.width() * (0.55 if self._opengl else 1.0))
         n = max(len(windows), 1)
         cols = 1 if n == 1 else 2
         rows = (n + cols - 1) // cols
@@ -283,37 +313,71 @@ class MainWindow(QtWidgets.QMainWindow):
         """Start the session and the display."""
         self.session.start()
         self.display_timer.start()
+        self.camera_timer.start()
         self.status_timer.start()
         self.refresh_status()
 
+    def _set_camera_interval(self) -> None:
+        n = max(len(self.camera_windows), 1)
+        self.camera_timer.setInterval(max(int(round(1000.0 * self.camera_period / n)), 1))
+
+    def _check_cameras(self, names: list[str]) -> None:
+        if set(names) != set(self.camera_windows):
+            self._sync_camera_windows()
+            self._set_camera_interval()
+            self.arrange()
+
     def refresh_display(self) -> None:
-        """Draw the newest frame in every camera window and the 3D preview (≤ 30 times a second;
-        a frame already shown is skipped)."""
+        """Draw the newest frame in every camera window and the 3D preview, now."""
         snapshot = self.session.snapshot()
         if snapshot is None:
             return
-        if set(c.name for c in snapshot.cameras) != set(self.camera_windows):
-            self._sync_camera_windows()
-            self.arrange()
-        key = (snapshot.index, snapshot.paused, id(snapshot.markers))
-        if key == self._last_index and not snapshot.paused:
-            return
-        forced = self._last_index is None or self._last_index == -2
-        self._last_index = key
-        now = time.perf_counter()
-        for k, state in enumerate(snapshot.cameras):
+        self._check_cameras([c.name for c in snapshot.cameras])
+        for state in snapshot.cameras:
             window = self.camera_windows.get(state.name)
-            if window is None:
-                continue
-            # Each window every camera_period; the windows' turns are spread over the period.
-            due = self._due.setdefault(
-                state.name, now + self.camera_period * k / max(len(snapshot.cameras), 1))
-            if forced or now >= due or window.state is None:
+            if window is not None:
                 window.show_state(state, snapshot.paused)
-                self._due[state.name] = max(due + self.camera_period, now)
-        if self.preview is not None:
-            self.preview.show_snapshot(snapshot)
+                self._shown[state.name] = (state.index, snapshot.paused)
+        self._show_preview(snapshot, force=True)
         self.display_count += 1
+
+    def refresh_preview(self) -> None:
+        """Draw the newest markers in the 3D preview (a frame already shown is skipped)."""
+        if self.preview is None or self.preview.gl is None:
+            return
+        snapshot = self.session.snapshot(images=False, cameras=[])
+        if snapshot is not None:
+            self._show_preview(snapshot)
+
+    def _show_preview(self, snapshot: Snapshot, force: bool = False) -> None:
+        if self.preview is None:
+            return
+        key = (snapshot.index, snapshot.paused, id(snapshot.markers))
+        if force or key != self._preview_shown:
+            self._preview_shown = key
+            self.preview.show_snapshot(snapshot)
+
+    def refresh_next_camera(self) -> None:
+        """Draw the newest frame in the next camera window in turn (skipped when it shows that
+        frame already)."""
+        names = [c.name for c in self.session.cameras]
+        if not names:
+            return
+        self._check_cameras(names)
+        self._turn = (self._turn + 1) % len(names)
+        name = names[self._turn]
+        window = self.camera_windows.get(name)
+        if window is None:
+            return
+        snapshot = self.session.snapshot(cameras=[name])
+        if snapshot is None or not snapshot.cameras:
+            return
+        state = snapshot.cameras[0]
+        key = (state.index, snapshot.paused)
+        if key != self._shown.get(name) or window.state is None:
+            window.show_state(state, snapshot.paused)
+            self._shown[name] = key
+            self.display_count += 1
 
     def refresh_status(self) -> None:
         """Status bar (resolution and frames per second), capture time, messages."""
@@ -324,7 +388,11 @@ class MainWindow(QtWidgets.QMainWindow):
                 label.setText(f"{cam.name}  {cam.size[0]}×{cam.size[1]}  "
                               f"{fps.get(cam.name, 0.0):5.1f} fps")
         rec = self.session.recording
-        if rec is not None:
+        preparing = self.session.preparing
+        if preparing is not None and rec is None:
+            self.capture_label.setText(f"starting: {preparing}…")
+            self.capture_label.setStyleSheet("padding: 0 8px; color: #cc9;")
+        elif rec is not None:
             minutes, seconds = divmod(rec.seconds, 60.0)
             self.capture_label.setText(f"● REC  {int(minutes):02d}:{seconds:05.2f}  "
                                        f"({rec.frames} frames)")
@@ -441,7 +509,6 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._resume_after_label:
             self._resume_after_label = False
             self.session.resume()
-        self._last_index = -2
         self.refresh_display()
 
     def clear_clicked(self, camera: str, x: float, y: float) -> None:
@@ -454,7 +521,6 @@ class MainWindow(QtWidgets.QMainWindow):
             return
         if self._guard("label", lambda: self.session.clear_label(camera, name)):
             self.statusBar().showMessage(f"{camera}: label {name} cleared", 4000)
-        self._last_index = -2
         self.refresh_display()
 
     def clear_labels(self) -> None:
@@ -515,7 +581,6 @@ class MainWindow(QtWidgets.QMainWindow):
         else:
             self._guard("pause", self.session.pause)
         self._update_actions()
-        self._last_index = -2
         self.refresh_display()
 
     def choose_output_folder(self, path: str | Path | None = None) -> None:
@@ -621,7 +686,9 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def closeEvent(self, event: QtGui.QCloseEvent) -> None:  # noqa: N802 - Qt's name
         """Finish any recording (its file is saved), then stop the cameras."""
+        self._closed = True
         self.display_timer.stop()
+        self.camera_timer.stop()
         self.status_timer.stop()
         if self.calibration_dialog is not None:
             self.calibration_dialog.cancel_jobs()

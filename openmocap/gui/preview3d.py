@@ -51,9 +51,9 @@ def _keep_the_lock_in_gl_calls(opengl) -> None:  # noqa: ANN001 - the OpenGL pac
     """
     import ctypes
 
+    opengl.ERROR_CHECKING = False  # read once, when OpenGL.platform is first imported
     import OpenGL.platform
 
-    opengl.ERROR_CHECKING = False
     OpenGL.platform.PLATFORM.DEFAULT_FUNCTION_TYPE = ctypes.PYFUNCTYPE
 
 

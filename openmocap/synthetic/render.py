@@ -348,6 +348,60 @@ def render_markers(
     return out.reshape(h, w)
 
 
+def pixel_light(
+    size: tuple[int, int], xy: np.ndarray, radius: np.ndarray, style: RenderStyle
+) -> tuple[np.ndarray, np.ndarray]:
+    """The light of :func:`marker_light`, summed per pixel, without what cannot change a pixel.
+
+    Light under 0.5 DN never changes a rounded pixel, so it is left out:
+    :func:`render_light` with these gives exactly :func:`render_markers`' image.
+
+    Returns
+    -------
+    index : (k,) int64 distinct flat pixel indices, ascending
+    value : (k,) float64 DN to add at each (>= 0.5)
+    """
+    index, value = marker_light(size, xy, radius, style)
+    if len(index) == 0:
+        return index, value
+    unique, inverse = np.unique(index, return_inverse=True)
+    total = np.bincount(inverse, weights=value)  # summed in the order render_markers sums
+    keep = total >= 0.5
+    return unique[keep], total[keep]
+
+
+def render_light(
+    size: tuple[int, int],
+    index: np.ndarray,
+    value: np.ndarray,
+    rng: np.random.Generator,
+    style: RenderStyle = RenderStyle(),  # noqa: B008 - frozen dataclass
+    clutter: Clutter | None = None,
+) -> np.ndarray:
+    """:func:`render_markers` from the markers' light already summed (:func:`pixel_light`):
+    the same image for the same ``rng``, at a fraction of the cost (a live camera keeps each
+    frame's light and renders it again on every loop of its motion).
+
+    Returns
+    -------
+    (height, width) uint8
+    """
+    w, h = size
+    n = w * h
+    bank = _noise_bank(n, float(style.background), float(style.noise_sigma))
+    start = int(rng.integers(0, len(bank) - n + 1))
+    out = bank[start : start + n].copy()
+    if clutter is not None:
+        if clutter.size != (w, h):
+            raise ValueError(f"clutter is for size {clutter.size}, the image is {(w, h)}")
+        out[clutter.index] = np.clip(out[clutter.index] + clutter.value, 0, 255).astype(np.uint8)
+    if len(index):
+        out[index] = np.clip(np.rint(out[index] + value), 0, 255).astype(np.uint8)
+    if clutter is not None and len(clutter.hot):
+        out[clutter.hot] = 255
+    return out.reshape(h, w)
+
+
 def isolated_markers_scene(
     rng: np.random.Generator,
     size: tuple[int, int] = (640, 480),
