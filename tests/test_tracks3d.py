@@ -45,12 +45,24 @@ def test_gated_assignment_is_global() -> None:
 
 
 def test_birth_needs_evidence_by_cameras() -> None:
-    tracks = Tracks3D(DT)
+    tracks = Tracks3D(DT, TracksSettings(birth_evidence=5))
     a, b = np.array([0.0, 0, 1000]), np.array([500.0, 0, 1000])
-    seen = step(tracks, [a, b], cameras=[4, 2])
-    assert list(seen) == ["M001"]  # four cameras: at once; two cameras: not yet
+    assert step(tracks, [a, b], cameras=[4, 2]) == {}  # no column on a first frame
+    assert step(tracks, [a, b], cameras=[4, 2]) == {}
+    assert step(tracks, [a, b], cameras=[4, 2]) == {"M001": 0}  # four cameras: third frame
     assert step(tracks, [a, b], cameras=[4, 2]) == {"M001": 0}
-    assert step(tracks, [a, b], cameras=[4, 2]) == {"M001": 0, "M002": 1}  # third frame
+    assert step(tracks, [a, b], cameras=[4, 2]) == {"M001": 0, "M002": 1}  # two: fifth
+
+
+def test_a_marker_glimpsed_for_two_frames_never_becomes_a_column() -> None:
+    tracks = Tracks3D(DT)
+    rng = np.random.default_rng(1)
+    for _ in range(10):  # a blob seen by every camera for two frames, somewhere new each time
+        p = rng.uniform(-2000, 2000, 3)
+        step(tracks, [p], cameras=4)
+        step(tracks, [p + 1.0], cameras=4)
+        step(tracks, np.empty((0, 3)))
+    assert tracks.columns == []
 
 
 def test_a_two_camera_flicker_never_becomes_a_marker() -> None:
@@ -97,11 +109,27 @@ def test_partners_carry_a_hidden_marker_through_an_occlusion() -> None:
 def test_a_track_dies_after_coasting_too_long() -> None:
     settings = TracksSettings()
     tracks = Tracks3D(DT, settings)
-    step(tracks, [[0.0, 0, 1000]])
+    for _ in range(3):
+        step(tracks, [[0.0, 0, 1000]])
     for _ in range(round(settings.coast_s / DT) + 2):
         step(tracks, np.empty((0, 3)))
     assert len(tracks.id) == 0
-    assert step(tracks, [[0.0, 0, 1000]]) == {"M002": 0}  # no partners: a new marker
+    for _ in range(3):
+        seen = step(tracks, [[0.0, 0, 1000]])
+    assert seen == {"M002": 0}  # no partners: a new marker
+
+
+def test_a_lone_marker_back_near_where_it_was_going_keeps_its_name() -> None:
+    # No partners, hidden for longer than hold_s: it comes back where its velocity takes it
+    # (the held prediction has fallen behind), seen by two cameras only.
+    tracks = Tracks3D(DT)
+    path = segment(80, np.array([0.0, 0, 1000]), np.array([1500.0, 0, 0]))
+    other = np.array([-800.0, 0, 900])
+    for f in range(80):
+        hidden = 30 <= f < 45  # 0.15 s
+        seen = step(tracks, [other] if hidden else [other, path[f]],
+                    cameras=[4] if hidden else [4, 2])
+    assert seen == {"M001": 0, "M002": 1} and len(tracks.columns) == 2
 
 
 def rigid_body(n_frames: int, seed: int = 0) -> np.ndarray:
@@ -157,8 +185,11 @@ def test_a_merged_blob_is_not_taken_for_the_marker() -> None:
 def test_labels_name_tracks_and_columns_are_reserved() -> None:
     tracks = Tracks3D(DT)
     tracks.reserve(["Head", "Wrist"])
-    tracks.predict()
     p = points([[0.0, 0, 1700], [300.0, 0, 1000], [-300.0, 0, 1000]])
+    for _ in range(2):  # not yet confirmed: no columns
+        tracks.predict()
+        assert (tracks.step(p).column < 0).all()
+    tracks.predict()
     ids = tracks.associate(p)
     tracks.label(ids[[1]], ["Wrist"])  # a label clicked on the second point's POI
     frame = tracks.commit(p, ids)

@@ -181,10 +181,10 @@ class TrackingReconstructor(Reconstructor):
         """Name tracks from labelled POIs; follow labelled POIs no point uses yet."""
         tracks = self.tracks
         assert tracks is not None
+        if not self.pending and not any(np.count_nonzero(v.pois.labels) for v in views):
+            return
         labelled = [np.flatnonzero(v.pois.labels != "") if len(v.pois) else np.empty(0, int)
                     for v in views]
-        if not any(len(rows) for rows in labelled) and not self.pending:
-            return
         names: dict[int, dict[str, int]] = {}
         for c, rows in enumerate(labelled):
             if len(rows) == 0:

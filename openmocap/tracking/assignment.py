@@ -7,7 +7,8 @@ solution minimises the total cost over the whole problem at once (no
 first-come order):
 
 - a row with one candidate column that no other row wants is matched
-  directly (in steady-state tracking that is nearly every row);
+  directly (in steady-state tracking that is nearly every row; a compiled
+  pass, :func:`~openmocap.tracking.tracks3d_kernels.split_contested`);
 - the contested rest is solved exactly by ``scipy.optimize.linear_sum_assignment``
   on the contested rows and columns only, with one "unmatched" column per row.
 
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+
+from openmocap.tracking.tracks3d_kernels import split_contested
 
 
 def gated_assignment(
@@ -42,21 +45,19 @@ def gated_assignment(
     -------
     (matched rows, matched columns), int arrays of equal length.
     """
-    rows = np.asarray(rows, dtype=np.intp)
-    cols = np.asarray(cols, dtype=np.intp)
-    cost = np.asarray(cost, dtype=np.float64)
-    miss = np.broadcast_to(np.asarray(miss, dtype=np.float64), (n_rows,))
-    keep = cost < miss[rows]
-    if not np.isfinite(miss).all():  # "never unmatched": any pair beats no pair
-        miss = np.where(np.isfinite(miss), miss, 2.0 * np.abs(cost).max(initial=0.0) + 1.0)
-    rows, cols, cost = rows[keep], cols[keep], cost[keep]
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    cols = np.ascontiguousarray(cols, dtype=np.int64)
+    cost = np.ascontiguousarray(cost, dtype=np.float64)
+    miss = np.array(np.broadcast_to(np.asarray(miss, dtype=np.float64), (n_rows,)))
     if len(rows) == 0:
         return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
-    per_row = np.bincount(rows, minlength=n_rows)
-    per_col = np.bincount(cols, minlength=n_cols)
-    alone = (per_row[rows] == 1) & (per_col[cols] == 1)
+    kind = split_contested(rows, cols, cost, miss, n_rows, n_cols)
+    if not np.isfinite(miss).all():  # "never unmatched": any pair beats no pair
+        kept = cost[kind > 0]
+        miss = np.where(np.isfinite(miss), miss, 2.0 * np.abs(kept).max(initial=0.0) + 1.0)
+    alone = kind == 1
     out_rows, out_cols = rows[alone], cols[alone]
-    contested = ~alone
+    contested = kind == 2
     if contested.any():
         r, c, w = rows[contested], cols[contested], cost[contested]
         row_ids, r_local = np.unique(r, return_inverse=True)
@@ -72,4 +73,4 @@ def gated_assignment(
         ok = full[sr, sc] < big
         out_rows = np.concatenate([out_rows, row_ids[sr[ok]]])
         out_cols = np.concatenate([out_cols, col_ids[sc[ok]]])
-    return out_rows, out_cols
+    return out_rows.astype(np.intp), out_cols.astype(np.intp)

@@ -20,26 +20,38 @@ Every frame, for all tracks at once (arrays over tracks):
   neighbour's. A pair is not allowed when the point breaks a distance to a
   rigid partner, when its blob in some camera is a merged one (``merge_ratio``
   times the track's usual area there), or when a track that missed the
-  last frame and has no partner to ask would take a two-camera point.
+  last frame and has no partner to ask would take a two-camera point
+  (unless the point lies within ``WEAK_REFIND * gate_mm`` of a prediction
+  no older than ``hold_s``).
   After the assignment, a track whose distances to its matched partners
   are more often wrong than right is unmatched again.
 - **update** the matched tracks; a track coasting for longer than
   ``coast_s`` dies.
 - **birth**: a point no track takes starts a tentative track; it is
   confirmed once its evidence reaches ``birth_evidence``, each frame
-  counting the point's cameras minus one (at most 3): a point seen by four
-  cameras is confirmed at once, a two-camera one after three consistent
-  frames. Tentative tracks that miss a frame die.
+  counting the point's cameras minus one (at most 3), and no sooner than
+  its ``BIRTH_FRAMES``-th frame: a point seen by four cameras is confirmed
+  on its third frame, as is a two-camera one with three consistent frames.
+  Tentative tracks that miss a frame die, unwritten.
 
 Identities: a confirmed track gets an output column. A column is a label
 (from a labelled POI the track's point used, see :meth:`Tracks3D.label`),
 or ``M001``, ``M002``, ... in order of first appearance. When a track dies
 its column is remembered with its rigid partners and its distances to
-them. A new track that keeps those distances for ``reid_frames`` frames in
-a row (or, for a track still coasting, stays in its gate) takes the column
-back -- so a marker that reappears after an occlusion keeps its name -- and
-until that is settled it writes nothing, rather than start a column it
-would leave a few frames later.
+them. A new track (counted from its second frame) that keeps those
+distances for ``reid_frames`` frames in a row (or, for a track still
+coasting, stays in its gate around where it is predicted or where its last
+velocity takes it) takes the column back once it is confirmed -- so a
+marker that reappears after an occlusion keeps its name -- and until that
+is settled it writes nothing, rather than start a column it would leave a
+few frames later. A column is created only for a confirmed track seen in
+that frame, so every column has samples.
+
+The per-frame work (prediction from partners, candidate pairs and their
+costs, the rigid check, the update, the pair statistics, the candidates
+for taking a name back) runs in compiled kernels
+(:mod:`~openmocap.tracking.tracks3d_kernels`) over the packed state
+arrays; Python handles the rare events (births, deaths, names).
 """
 
 from __future__ import annotations
@@ -50,7 +62,18 @@ import numpy as np
 
 from openmocap.reconstruction.correspondence import Points3D
 from openmocap.settings import TracksSettings
+from openmocap.tracking import tracks3d_kernels as kernels
 from openmocap.tracking.assignment import gated_assignment
+
+BIRTH_FRAMES = 3
+"""A new track is confirmed no sooner than its third frame, however many cameras see it: a
+blob's chance match or a marker glimpsed for a frame or two never becomes a column."""
+N_PARTNERS = 6
+"""A track's rigid partners are its steadiest six."""
+WEAK_REFIND = 0.5
+"""A coasting track with no partner to ask re-finds its marker from a two-camera point only
+within this fraction of ``gate_mm`` of a fresh prediction (coasted no longer than
+``hold_s``)."""
 
 
 @dataclass
@@ -67,7 +90,7 @@ class _Lost:
     count: np.ndarray  # (p,) frames that distance was measured in
     area: np.ndarray  # (C,) usual blob area in each camera
     track: int = -1  # the track's id
-    predicted: np.ndarray | None = None  # (3,) where a coasting track is predicted now
+    predicted: np.ndarray | None = None  # (2, 3) where a coasting track may be now
     gate: float = np.inf  # how far from there, units
 
 
@@ -104,11 +127,12 @@ class Tracks3D:
         self._reserved: dict[str, int] = {}  # label -> column
         self._next_id = 0
         self._next_m = 1
-        self._unnamed: set[int] = set()  # the M001... columns
+        self._unnamed = np.zeros(0, bool)  # per column: an M001... one
         self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
         self.lost: list[_Lost] = []
+        self._packed: dict[str, np.ndarray] | None = None  # lost as arrays, None: stale
         empty3 = np.empty((0, 3))
         self.id = np.empty(0, np.int64)
         self.x = empty3
@@ -141,6 +165,7 @@ class Tracks3D:
             return self._reserved[name]
         self.columns.append(name)
         self._owner.append(-1)
+        self._unnamed = np.append(self._unnamed, False)
         self._reserved[name] = len(self.columns) - 1
         return len(self.columns) - 1
 
@@ -171,6 +196,7 @@ class Tracks3D:
                 if len(other):
                     self.column[other[0]] = -1
             self.lost = [lost for lost in self.lost if lost.column != column]
+            self._packed = None
             self._set_column(row, column)
             self.confirmed[row] = True
         # A confirmed track that lost its label to another gets a fresh column.
@@ -179,7 +205,7 @@ class Tracks3D:
 
     def _give_column(self, row: int) -> int:
         column = self._new_column()
-        self._unnamed.add(column)
+        self._unnamed[column] = True
         self._set_column(row, column)
         return column
 
@@ -207,7 +233,10 @@ class Tracks3D:
         gate = self.p.gate_mm + self.p.coast_gate_mm_s * self.dt * (age - 1)
         coasting = np.flatnonzero(age > 1)
         if len(coasting):
-            by_partners = self._partner_prediction(coasting, predicted, age)
+            rigid, mean, spread = self.rigidity()
+            by_partners = kernels.partner_prediction(
+                coasting, predicted, age, self.confirmed, self.offset, rigid, mean, spread,
+                self.p.gate_mm * self.unit, N_PARTNERS)
             ok = np.isfinite(by_partners).all(axis=1)
             predicted[coasting[ok]] = by_partners[ok]
             gate[coasting[ok]] = self.p.gate_mm
@@ -245,7 +274,9 @@ class Tracks3D:
         self._update(rows, points.xyz[cols], points.n_cameras[cols], areas[cols])
         track_of_point[cols] = self.id[rows]
         self._bury(~matched)
-        free = np.setdiff1d(np.arange(K), cols)
+        taken = np.zeros(K, bool)
+        taken[cols] = True
+        free = np.flatnonzero(~taken)
         track_of_point[free] = self._spawn(points.xyz[free], points.n_cameras[free], areas[free])
         return track_of_point
 
@@ -272,13 +303,18 @@ class Tracks3D:
         out = np.full(len(track_ids), -1, np.int64)
         if len(self.id) == 0 or len(track_ids) == 0:
             return out
-        if self._alias:
-            track_ids = np.array([self._resolve(int(t)) for t in np.asarray(track_ids)])
+        track_ids = np.asarray(track_ids, np.int64)
         order = np.argsort(self.id)
-        pos = np.searchsorted(self.id[order], track_ids)
-        pos = np.minimum(pos, len(order) - 1)
-        hit = self.id[order][pos] == track_ids
+        ids = self.id[order]
+        pos = np.minimum(np.searchsorted(ids, track_ids), len(order) - 1)
+        hit = ids[pos] == track_ids
         out[hit] = order[pos[hit]]
+        if self._alias:  # ids of tracks continued by others (rare): follow them
+            for i in np.flatnonzero(~hit & (track_ids >= 0)).tolist():
+                tid = self._resolve(int(track_ids[i]))
+                j = min(int(np.searchsorted(ids, tid)), len(ids) - 1)
+                if ids[j] == tid:
+                    out[i] = order[j]
         return out
 
     def _resolve(self, track_id: int) -> int:
@@ -291,57 +327,22 @@ class Tracks3D:
     def _assign(self, xyz: np.ndarray, areas: np.ndarray, n_cameras: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
         """Gated global assignment of points to tracks: (track rows, point rows)."""
-        predicted, gate = self._predicted, self._gate * self.unit
-        diff = predicted[:, None, :] - xyz[None, :, :]
-        d2 = (diff * diff).sum(axis=2)  # (T, K)
-        inside = d2 <= (gate * gate)[:, None]
-        # A two-camera point (the likeliest to be a ghost) re-finds a track only near its
-        # prediction.
+        gate = self._gate * self.unit
         base = self.p.gate_mm * self.unit
-        weak = n_cameras <= 2
-        inside[:, weak] &= d2[:, weak] <= base * base
-        with np.errstate(invalid="ignore"):
-            oversized = (areas[None, :, :] > self.p.merge_ratio * self.area[:, None, :])
-        inside &= ~oversized.any(axis=2)
-        t, k = np.nonzero(inside)
-        if len(t) == 0:
-            return t, k
-        consistent, checked = self._partner_votes(t, xyz[k])
-        # With partners to ask, every one must agree; without, a track that missed the last
-        # frame re-finds its marker only from a point of three cameras or more.
-        ok = consistent == checked
-        ok &= (checked > 0) | (self.age[t] == 0) | ~weak[k]
-        t, k, consistent = t[ok], k[ok], consistent[ok]
-        s = gate / 3.0
-        log_s = 6.0 * np.log(s)
+        rigid, mean, spread = self.rigidity()
         # Tentative tracks pay more: confirmed ones keep their points first. Each partner
         # that agrees makes the pair likelier: a chance agreement within a few mm is a few
-        # percent likely, a likelihood ratio of e^4 (8 in these units, twice the NLL).
+        # percent likely, a likelihood ratio of e^4 (8 in these units, twice the NLL). A
+        # partner's prediction over one frame is off by a few mm on a fast limb.
         extra = np.where(self.confirmed, 0.0, 3.0)
-        cost = d2[t, k] / (s[t] ** 2) + log_s[t] + extra[t] - 8.0 * consistent
+        t, k, cost = kernels.candidate_pairs(
+            self._predicted, gate, xyz, n_cameras <= 2, areas, self.area, self.p.merge_ratio,
+            self.age, self.confirmed, rigid, mean, spread,
+            (self.p.rigid_tolerance_mm + 5.0) * self.unit, base,
+            max(1, round(self.p.hold_s / self.dt)), WEAK_REFIND, extra)
+        log_s = 6.0 * np.log(gate / 3.0)
         miss = 9.0 + log_s + extra + 1e-9
         return gated_assignment(t, k, cost, miss, len(self.id), len(xyz))
-
-    def _partner_votes(self, t: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For candidate pairs (track ``t``, point ``xyz``): how many of the track's rigid
-        partners seen in the last frame (at their predictions) the point's distances agree
-        with, and how many there were."""
-        rigid, mean, spread = self.rigidity()
-        usable = rigid & ((self.age == 0) & self.confirmed)[None, :]
-        if not usable[t].any():
-            z = np.zeros(len(t), np.int64)
-            return z, z
-        # A partner's prediction over one frame is off by a few mm on a fast limb.
-        allowed = 3.0 * spread + (self.p.rigid_tolerance_mm + 5.0) * self.unit
-        rows = np.unique(t)
-        partner = np.zeros((len(t), len(self.id)), bool)
-        partner[:] = usable[t]
-        del rows
-        dist = np.linalg.norm(xyz[:, None, :] - self._predicted[None, :, :], axis=2)
-        agree = np.abs(dist - mean[t]) <= allowed[t]
-        checked = partner.sum(axis=1)
-        consistent = (partner & agree).sum(axis=1)
-        return consistent, checked
 
     def rigidity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((T, T) bool rigid partners, (T, T) mean distance, (T, T) its spread), units."""
@@ -350,13 +351,8 @@ class Tracks3D:
         return self._rigidity
 
     def _rigidity_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n = self.n_pair
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = self.sum_d / n
-            spread = np.sqrt(np.maximum(self.sum_d2 / n - mean * mean, 0.0))
-        rigid = (n >= self.p.rigid_frames) & (spread <= self.p.rigid_mm * self.unit)
-        np.fill_diagonal(rigid, False)
-        return rigid, mean, spread
+        return kernels.rigidity(self.n_pair, self.sum_d, self.sum_d2, float(self.p.rigid_frames),
+                                self.p.rigid_mm * self.unit)
 
     def _check_rigid(self, rows: np.ndarray, xyz: np.ndarray, cols: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
@@ -372,53 +368,17 @@ class Tracks3D:
         if len(rows) < 2:
             return rows, cols
         rigid, mean, spread = self.rigidity()
-        sub = np.ix_(rows, rows)
-        rigid, mean, spread = rigid[sub], mean[sub], spread[sub]
-        if not rigid.any():
-            return rows, cols
-        d = np.sqrt(((xyz[:, None, :] - xyz[None, :, :]) ** 2).sum(axis=2))
-        allowed = 3.0 * spread + self.p.rigid_tolerance_mm * self.unit
-        off = np.abs(d - mean) > allowed
-        weight = np.where(rigid, 1.0 / allowed, 0.0)  # a steadier partner says more
-        keep = np.ones(len(rows), bool)
-        for _ in range(len(rows)):
-            w = weight * keep[None, :] * keep[:, None]
-            wrong = (w * off).sum(axis=1)
-            right = (w * ~off).sum(axis=1)
-            bad = wrong > right
-            if not bad.any():
-                break
-            # The worst first: its wrong distances may be what makes others look wrong.
-            worst = np.argmax(np.where(bad, wrong - right, -np.inf))
-            keep[worst] = False
+        keep = kernels.rigid_keep(rows.astype(np.int64), np.ascontiguousarray(xyz), rigid, mean,
+                                  spread, self.p.rigid_tolerance_mm * self.unit)
         return rows[keep], cols[keep]
 
     def _update(self, rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray,
                 areas: np.ndarray) -> None:
-        if len(rows):
-            usual = self.area[rows]
-            self.area[rows] = np.where(np.isnan(areas), usual,
-                                       np.where(np.isnan(usual), areas, 0.9 * usual + 0.1 * areas))
-            age = self.age[rows] + 1
-            predicted = self._predicted[rows]
-            gap_velocity = (xyz - self.x[rows]) / (self.dt * age)[:, None]
-            filtered = self.v[rows] + (self.p.beta / self.dt) * (xyz - predicted)
-            young = self.hits[rows] == 1
-            v = np.where(((age > 1) | young)[:, None], gap_velocity, filtered)
-            self.x[rows] = xyz
-            self.v[rows] = v
-            self.age[rows] = 0
-            self.seen_by[rows] = n_cameras
-            self.hits[rows] += 1
-            self.evidence[rows] += _evidence(n_cameras)
-        unmatched = np.ones(len(self.id), bool)
-        unmatched[rows] = False
-        self.age[unmatched] += 1
-        # Each measured track's offsets from the others, kept for when it is lost.
-        measured = self.age == 0
-        if measured.any():
-            self.offset[measured] = self.x[measured][:, None, :] - self.x[None, :, :]
-            self.offset[np.ix_(measured, ~measured)] = np.nan
+        kernels.update_tracks(
+            rows.astype(np.int64), np.ascontiguousarray(xyz), n_cameras.astype(np.int64),
+            np.ascontiguousarray(areas), self._predicted, self.x, self.v, self.age,
+            self.seen_by, self.hits, self.evidence, self.area, self.offset, self.dt,
+            self.p.beta)
 
     def _bury(self, unmatched: np.ndarray) -> None:
         limit = max(1, round(self.p.coast_s / self.dt))
@@ -434,43 +394,16 @@ class Tracks3D:
         record = self._record(row)
         if len(record.partners):
             self.lost.append(record)
+            self._packed = None
 
     def _partners(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rows of a track's rigid partners (the steadiest six), their mean distance and its
         spread (units)."""
         rigid, mean, spread = (a[row] for a in self.rigidity())
         rows = np.flatnonzero(rigid)
-        order = np.argsort(spread[rows])[:6]
+        order = np.argsort(spread[rows], kind="stable")[:N_PARTNERS]
         rows = rows[order]
         return rows, mean[rows], spread[rows]
-
-    def _partner_prediction(self, rows: np.ndarray, predicted: np.ndarray, age: np.ndarray
-                            ) -> np.ndarray:
-        """(len(rows), 3): where rigid partners say each coasting track is in the coming frame
-        (NaN where they cannot say).
-
-        The partners are those measured in the last frame, at their own
-        predictions (``predicted``, constant velocity over one frame). Three or
-        more give a rigid fit of the offsets the track had from them when last
-        seen; two give the point, at its distances from both, nearest where
-        their offsets carry it.
-        """
-        out = np.full((len(rows), 3), np.nan)
-        tolerance = self.p.gate_mm * self.unit
-        for i, row in enumerate(rows.tolist()):
-            partners, distance, _ = self._partners(row)
-            offsets = self.offset[row, partners]
-            ok = np.isfinite(offsets).all(axis=1) & (age[partners] == 1) & \
-                self.confirmed[partners]
-            if ok.sum() >= 3:
-                out[i] = _carry(predicted[partners[ok]], offsets[ok], tolerance)
-            if ok.sum() == 2 or (ok.sum() >= 3 and not np.isfinite(out[i]).all()):
-                a, b = np.flatnonzero(ok)[:2]
-                guess = 0.5 * (predicted[partners[a]] + offsets[a]
-                               + predicted[partners[b]] + offsets[b])
-                out[i] = _two_spheres(predicted[partners[a]], predicted[partners[b]],
-                                      distance[a], distance[b], guess)
-        return out
 
     def _keep(self, keep: np.ndarray) -> None:
         if keep.all():
@@ -480,11 +413,11 @@ class Tracks3D:
                      "area", "since", "seen_by", "_predicted", "_gate"):
             value = getattr(self, name)
             if len(value) == len(keep):
-                setattr(self, name, value[keep])
-        self.offset = self.offset[keep][:, keep]
-        self.n_pair = self.n_pair[keep][:, keep]
-        self.sum_d = self.sum_d[keep][:, keep]
-        self.sum_d2 = self.sum_d2[keep][:, keep]
+                setattr(self, name, np.ascontiguousarray(value[keep]))
+        rows = np.flatnonzero(keep)
+        ix = np.ix_(rows, rows)
+        for name in ("offset", "n_pair", "sum_d", "sum_d2"):  # C order, for the kernels
+            setattr(self, name, np.ascontiguousarray(getattr(self, name)[ix]))
 
     def _spawn(self, xyz: np.ndarray, n_cameras: np.ndarray, areas: np.ndarray) -> np.ndarray:
         k = len(xyz)
@@ -526,20 +459,24 @@ class Tracks3D:
     def _confirm(self) -> list[int]:
         """Confirm tentative tracks with enough evidence; let new tracks continue lost ones;
         give the others columns. Returns the columns created."""
-        ready = self.evidence >= self.p.birth_evidence
+        ready = (self.evidence >= self.p.birth_evidence) & (self.hits >= BIRTH_FRAMES)
         self.confirmed |= ready
         # New tracks, and tracks that got an unlabelled column lately (for twice coast_s),
         # may turn out to continue a lost track: look again every frame while they are young.
         young = self.frame - self.since <= max(1, round(2 * self.p.coast_s / self.dt))
-        unnamed = np.array([c < 0 or c in self._unnamed for c in self.column.tolist()], bool)
-        candidates = np.flatnonzero(self.confirmed & (self.age == 0) & unnamed
+        unnamed = self.column < 0
+        if len(self._unnamed):
+            unnamed |= self._unnamed[np.maximum(self.column, 0)]
+        # (From a track's second frame: most one-frame tracks are chance matches.)
+        candidates = np.flatnonzero((self.age == 0) & (self.hits >= 2) & unnamed
                                     & ((self.column < 0) | young))
         replaced = self._reacquire(candidates) if len(candidates) else []
         # A new track that looks like a lost one waits (unwritten) until that is settled,
         # rather than starting a column it would leave a few frames later.
         waiting = {tid for tid, _ in self._streak}
         born = [self._give_column(row) for row in np.flatnonzero(
-            self.confirmed & (self.column < 0)).tolist() if int(self.id[row]) not in waiting]
+            self.confirmed & (self.column < 0) & (self.age == 0)).tolist()
+            if int(self.id[row]) not in waiting]
         if replaced:
             self._keep(~np.isin(self.id, replaced))
         return born
@@ -562,26 +499,42 @@ class Tracks3D:
         made once the same pair has won ``reid_frames`` frames in a row.
         Returns the ids of the coasting tracks continued (to be removed).
         """
-        self.lost = [lost for lost in self.lost
-                     if (self.frame - lost.frame) * self.dt <= self.p.forget_s
-                     and self._owner[lost.column] < 0]
+        if self.lost:
+            lost = self._lost_arrays()
+            owner = np.asarray(self._owner)[lost["column"]]
+            alive = ((self.frame - lost["frame"]) * self.dt <= self.p.forget_s) & (owner < 0)
+            if not alive.all():
+                self.lost = [self.lost[i] for i in np.flatnonzero(alive).tolist()]
+                self._packed = None
         if len(rows) == 0:
+            self._streak = {}
             return []
         coasting = np.flatnonzero(self.confirmed & (self.age >= 2) & (self.column >= 0))
-        records = list(self.lost)
+        records = []
+        lost_rows = np.empty(0, np.int64)
+        if self.lost:  # only those some new track could have reached are worth a closer look
+            lost = self._lost_arrays()
+            gap = np.linalg.norm(lost["position"][:, None, :] - self.x[rows][None], axis=2)
+            lost_rows = np.flatnonzero((gap <= lost["reach"][:, None]).any(axis=1))
+            records = [self.lost[i] for i in lost_rows.tolist()]
         if len(coasting) and len(self._predicted) == len(self.id):
             # Only coasting tracks some new track is near are worth a closer look.
-            gap = np.linalg.norm(self._predicted[coasting][:, None, :]
-                                 - self.x[rows][None, :, :], axis=2)
-            coasting = coasting[(gap <= (self._gate[coasting] * self.unit)[:, None]).any(axis=1)]
-            for r in coasting.tolist():
+            # Where it is predicted (held still after hold_s), or where its velocity has
+            # taken it.
+            moved = self.x[coasting] + self.v[coasting] * (self.dt * self.age[coasting])[:, None]
+            gap = np.minimum(
+                np.linalg.norm(self._predicted[coasting][:, None, :] - self.x[rows][None], axis=2),
+                np.linalg.norm(moved[:, None, :] - self.x[rows][None], axis=2))
+            near = gap <= (self._gate[coasting] * self.unit)[:, None]
+            for r, m in zip(coasting[near.any(axis=1)].tolist(), moved[near.any(axis=1)],
+                            strict=True):
                 record = self._record(r)
-                record.predicted = self._predicted[r]
+                record.predicted = np.stack([self._predicted[r], m])
                 record.gate = float(self._gate[r]) * self.unit
                 records.append(record)
         if not records:
+            self._streak = {}
             return []
-        tol = self.p.rigid_tolerance_mm * self.unit
         # Partners seen now are where they were measured; missed for a frame or two, where
         # they are predicted to be.
         where_now = self.x.copy()
@@ -590,50 +543,11 @@ class Tracks3D:
             where_now[recent] = self._predicted[recent]
         else:
             recent[:] = False
-        base = self.p.gate_mm * self.unit
-        hold = max(1, round(self.p.hold_s / self.dt))
-        candidates = []
-        for j, record in enumerate(records):
-            partner_rows = self._rows(record.partners)
-            ok = partner_rows >= 0
-            ok[ok] &= (((self.age[partner_rows[ok]] == 0) | recent[partner_rows[ok]])
-                       & self.confirmed[partner_rows[ok]])
-            n_partners = int(ok.sum())
-            if record.predicted is not None:  # coasting: near its prediction
-                gap = np.linalg.norm(self.x[rows] - record.predicted, axis=1)
-                near = gap <= record.gate
-                # Without partners only a fresh prediction (still moving on) is worth trusting.
-                close = (gap <= base) & (self.frame - record.frame <= hold)
-            else:
-                if n_partners == 0:
-                    continue
-                reach = (self.p.max_speed_mm_s * self.dt * (self.frame - record.frame)
-                         + self.p.gate_mm) * self.unit
-                near = np.linalg.norm(self.x[rows] - record.position, axis=1) <= reach
-                close = np.zeros(len(rows), bool)
-            with np.errstate(invalid="ignore"):
-                merged = (self.area[rows] > self.p.merge_ratio * record.area[None, :]).any(axis=1)
-            fits = near & ~merged
-            score = np.zeros(len(rows))
-            if n_partners:
-                dist = np.linalg.norm(self.x[rows][:, None, :]
-                                      - where_now[partner_rows[ok]][None], axis=2)
-                allowed = 3.0 * record.spread[ok] + tol
-                deviation = np.abs(dist - record.distance[ok][None, :]) / allowed[None, :]
-                fits &= (deviation <= 1.0).all(axis=1)
-                score = deviation.mean(axis=1)
-            if n_partners < 2:
-                # One distance is a sphere, none says nothing: the point must not be a ghost,
-                # or must stay where the coasting track is going.
-                fits &= (self.seen_by[rows] >= 3) | close if n_partners else close
-            for i in np.flatnonzero(fits):
-                candidates.append((int(i), j, float(score[i])))
-        if not candidates:
+        new, old, score = self._continuations(rows, records, lost_rows, where_now, recent)
+        if len(new) == 0:
             self._streak = {}
             return []
-        cand = np.array(candidates)
-        r, c = gated_assignment(cand[:, 0].astype(int), cand[:, 1].astype(int), cand[:, 2],
-                                np.inf, len(rows), len(records))
+        r, c = gated_assignment(new, old, score, np.inf, len(rows), len(records))
         # A continuation must hold for reid_frames frames in a row: a marker passing by
         # where a lost one should be fits once, by chance; the lost one keeps fitting.
         streak = {}
@@ -641,8 +555,8 @@ class Tracks3D:
             key = (int(self.id[rows[i]]), records[j].column)
             streak[key] = self._streak.get(key, 0) + 1
         self._streak = streak
-        keep = [n >= self.p.reid_frames for n in (
-            streak[(int(self.id[rows[i]]), records[j].column)]
+        keep = [n >= self.p.reid_frames and bool(self.confirmed[rows[i]]) for i, n in (
+            (i, streak[(int(self.id[rows[i]]), records[j].column)])
             for i, j in zip(r.tolist(), c.tolist(), strict=True))]
         r, c = r[np.array(keep, bool)], c[np.array(keep, bool)]
         replaced = []
@@ -656,8 +570,47 @@ class Tracks3D:
             # Records that name the old track as a partner now mean the new one.
             self._alias[record.track] = int(self.id[row])
         taken = {records[j].column for j in c.tolist()}
-        self.lost = [lost for lost in self.lost if lost.column not in taken]
+        if taken:
+            self.lost = [lost for lost in self.lost if lost.column not in taken]
+            self._packed = None
         return replaced
+
+    def _lost_arrays(self) -> dict[str, np.ndarray]:
+        """:attr:`lost` packed as arrays (rebuilt when the list changes): partner ids
+        (L, N_PARTNERS) (-1 pads), distance, spread, area (L, C), position (L, 3), frame,
+        column, reach (L,) units (how far each may have moved by now)."""
+        if self._packed is None:
+            self._packed = _pack(self.lost, self.area.shape[1], N_PARTNERS)
+        packed = self._packed
+        packed["reach"] = (self.p.max_speed_mm_s * self.dt * (self.frame - packed["frame"])
+                           + self.p.gate_mm) * self.unit
+        return packed
+
+    def _continuations(self, rows: np.ndarray, records: list[_Lost], lost_rows: np.ndarray,
+                       where_now: np.ndarray, recent: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lost records ``lost_rows`` of :attr:`lost` (the first of ``records``) and the
+        coasting ones after them, for :func:`~.tracks3d_kernels.continuation_pairs`: its
+        answer (indices into ``rows`` and ``records``, scores)."""
+        C = self.area.shape[1]
+        coasting = _pack(records[len(lost_rows):], C, N_PARTNERS)
+        if len(lost_rows):
+            lost = self._lost_arrays()
+            packed = {k: np.concatenate([lost[k][lost_rows], v]) for k, v in coasting.items()}
+        else:
+            packed = coasting
+        L = len(records)
+        reach = packed["gate"].copy()
+        if len(lost_rows):
+            reach[:len(lost_rows)] = self._lost_arrays()["reach"][lost_rows]
+        partners = self._rows(packed["partners"].ravel()).reshape(L, N_PARTNERS)
+        usable = ((self.age == 0) | recent) & self.confirmed
+        return kernels.continuation_pairs(
+            np.ascontiguousarray(self.x[rows]), np.ascontiguousarray(self.area[rows]),
+            self.seen_by[rows], partners, packed["distance"], packed["spread"],
+            packed["area"], packed["position"], reach, packed["predicted"],
+            packed["coasting"], where_now, usable, self.p.merge_ratio,
+            self.p.rigid_tolerance_mm * self.unit)
 
     def _record(self, row: int) -> _Lost:
         """A track's column, last position and rigid partners, as :attr:`lost` keeps them."""
@@ -685,13 +638,8 @@ class Tracks3D:
         seen = np.flatnonzero((self.age == 0) & self.confirmed)
         if len(seen) < 2:
             return
-        x = self.x[seen]
-        d = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=2))
-        ix = np.ix_(seen, seen)
         self._rigidity = None
-        self.n_pair[ix] += 1.0
-        self.sum_d[ix] += d
-        self.sum_d2[ix] += d * d
+        kernels.accumulate_pairs(seen, self.x, self.n_pair, self.sum_d, self.sum_d2)
 
     # --- output -----------------------------------------------------------------------------
 
@@ -707,66 +655,31 @@ def _evidence(n_cameras: np.ndarray) -> np.ndarray:
     return np.minimum(np.asarray(n_cameras, np.int64) - 1, 3)
 
 
-def _carry(partners_now: np.ndarray, offsets: np.ndarray, tolerance: float) -> np.ndarray:
-    """Where a point is, from partners' positions now ``(p, 3)`` and its offsets from them
-    when it was last seen ``(p, 3)``; NaN when the partners disagree by more than
-    ``tolerance``.
-
-    Three partners or more (not nearly collinear) give a rigid fit, refitted
-    without the worst partner while one misses by more than ``tolerance``;
-    fewer, the mean of the carried offsets.
-    """
-    keep = np.ones(len(partners_now), bool)
-    while keep.sum() >= 3:
-        now, off = partners_now[keep], offsets[keep]
-        spread = np.linalg.svd(off - off.mean(axis=0), compute_uv=False)
-        if spread[1] <= 0.2 * spread[0]:
-            break
-        where, miss = _rigid_carry(now, off)
-        if miss.max() <= tolerance:
-            return where
-        keep[np.flatnonzero(keep)[np.argmax(miss)]] = False
-    estimates = partners_now[keep] + offsets[keep]
-    if np.ptp(estimates, axis=0).max() > tolerance:
-        return np.full(3, np.nan)
-    return estimates.mean(axis=0)
-
-
-def _two_spheres(a: np.ndarray, b: np.ndarray, ra: float, rb: float, guess: np.ndarray
-                 ) -> np.ndarray:
-    """The point at distance ``ra`` from ``a`` and ``rb`` from ``b`` (a circle) nearest
-    ``guess`` (3,); NaN when the spheres do not meet."""
-    axis = b - a
-    length = float(np.linalg.norm(axis))
-    if length < 1e-9:
-        return np.full(3, np.nan)
-    axis /= length
-    along = (length * length + ra * ra - rb * rb) / (2.0 * length)
-    radius2 = ra * ra - along * along
-    if radius2 < 0:
-        return np.full(3, np.nan)
-    centre = a + along * axis
-    out = guess - centre
-    out -= (out @ axis) * axis
-    norm = float(np.linalg.norm(out))
-    if norm < 1e-9:
-        return np.full(3, np.nan)
-    return centre + out * (np.sqrt(radius2) / norm)
-
-
-def _rigid_carry(partners_now: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The point that keeps its offsets from 3+ partners under the best rigid motion, and how
-    far each partner is from where that motion puts it.
-
-    When the point was last seen at ``p``, partner ``j`` was at ``p - offsets[j]``;
-    the rotation and translation taking those to ``partners_now`` take ``p`` to the answer.
-    """
-    then = -offsets  # partners relative to the point, then (the point at the origin)
-    mean_then = then.mean(axis=0)
-    mean_now = partners_now.mean(axis=0)
-    H = (then - mean_then).T @ (partners_now - mean_now)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    moved = (then - mean_then) @ R.T + mean_now
-    return mean_now - R @ mean_then, np.linalg.norm(moved - partners_now, axis=1)
+def _pack(records: list[_Lost], n_cameras: int, n_partners: int) -> dict[str, np.ndarray]:
+    """Records as arrays, one row each (see :meth:`Tracks3D._lost_arrays`); coasting ones
+    also with their two predictions (L, 2, 3) and gate (L,)."""
+    L = len(records)
+    out = {
+        "partners": np.full((L, n_partners), -1, np.int64),
+        "distance": np.zeros((L, n_partners)),
+        "spread": np.zeros((L, n_partners)),
+        "area": np.full((L, n_cameras), np.nan),
+        "position": np.zeros((L, 3)),
+        "predicted": np.zeros((L, 2, 3)),
+        "gate": np.zeros(L),
+        "coasting": np.zeros(L, bool),
+        "frame": np.zeros(L, np.int64),
+        "column": np.zeros(L, np.int64),
+    }
+    for j, rec in enumerate(records):
+        k = len(rec.partners)
+        out["partners"][j, :k] = rec.partners
+        out["distance"][j, :k], out["spread"][j, :k] = rec.distance, rec.spread
+        out["area"][j] = rec.area
+        out["position"][j] = rec.position
+        out["frame"][j], out["column"][j] = rec.frame, rec.column
+        if rec.predicted is not None:
+            out["coasting"][j] = True
+            out["predicted"][j] = rec.predicted
+            out["gate"][j] = rec.gate
+    return out

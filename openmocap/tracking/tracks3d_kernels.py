@@ -1,0 +1,538 @@
+"""Compiled per-frame steps of the 3D tracker (:mod:`~openmocap.tracking.tracks3d`).
+
+Plain numpy-in, numpy-out kernels over the tracker's packed state: ``T``
+tracks (rows), ``K`` points of the frame, ``C`` cameras. Positions are in
+calibration units; ``rigid``, ``mean`` and ``spread`` are the (T, T) rigid
+partner table of :meth:`Tracks3D.rigidity`. Rare events (births, deaths,
+taking a name back) stay in Python. Compiled on first use and cached on disk
+by numba (``NUMBA_CACHE_DIR``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_kernel = njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_kernel
+def rigidity(n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray, rigid_frames: float,
+             rigid_spread: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From the (T, T) pair counts, sums of distances and of their squares: ((T, T) bool
+    rigid partners -- seen together ``rigid_frames`` times, distance spread at most
+    ``rigid_spread`` --, (T, T) mean distance (NaN: never seen together), (T, T) spread)."""
+    T = n_pair.shape[0]
+    rigid = np.zeros((T, T), np.bool_)
+    mean = np.full((T, T), np.nan)
+    spread = np.full((T, T), np.nan)
+    for i in range(T):
+        for j in range(T):
+            n = n_pair[i, j]
+            if n > 0:
+                m = sum_d[i, j] / n
+                s = np.sqrt(max(sum_d2[i, j] / n - m * m, 0.0))
+                mean[i, j] = m
+                spread[i, j] = s
+                rigid[i, j] = i != j and n >= rigid_frames and s <= rigid_spread
+    return rigid, mean, spread
+
+
+@_kernel
+def accumulate_pairs(seen: np.ndarray, x: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray,
+                     sum_d2: np.ndarray) -> None:
+    """Add this frame's distance of every pair of tracks ``seen`` (rows) to the (T, T) sums,
+    in place."""
+    for a in range(len(seen)):
+        i = seen[a]
+        for b in range(len(seen)):
+            j = seen[b]
+            d = np.sqrt((x[i, 0] - x[j, 0]) ** 2 + (x[i, 1] - x[j, 1]) ** 2
+                        + (x[i, 2] - x[j, 2]) ** 2)
+            n_pair[i, j] += 1.0
+            sum_d[i, j] += d
+            sum_d2[i, j] += d * d
+
+
+@_kernel
+def candidate_pairs(predicted: np.ndarray, gate: np.ndarray, xyz: np.ndarray, weak: np.ndarray,
+                    areas: np.ndarray, track_area: np.ndarray, merge_ratio: float,
+                    age: np.ndarray, confirmed: np.ndarray, rigid: np.ndarray,
+                    mean: np.ndarray, spread: np.ndarray, vote_tolerance: float, base: float,
+                    hold: int, weak_refind: float, extra: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The gated (track, point) pairs and their costs (see :meth:`Tracks3D._assign`).
+
+    ``predicted`` (T, 3) and ``gate`` (T,) units: where each track is expected;
+    ``weak`` (K,) two-camera points, allowed only within ``base`` of a
+    prediction; ``areas`` (K, C) and ``track_area`` (T, C) blob areas (a point
+    with a blob ``merge_ratio`` times the track's usual is not the track's);
+    each pair is checked against the track's rigid partners seen in the last
+    frame (at their predictions): all must agree within three spreads plus
+    ``vote_tolerance``. Without partners a coasting track takes a weak point
+    only within ``weak_refind * base`` of a prediction no older than ``hold``
+    frames. Returns (track rows, point rows, costs).
+    """
+    T, K, C = predicted.shape[0], xyz.shape[0], areas.shape[1]
+    usable = np.zeros(T, np.bool_)
+    for j in range(T):
+        usable[j] = age[j] == 0 and confirmed[j]
+    out_t = np.empty(T * K, np.int64)
+    out_k = np.empty(T * K, np.int64)
+    out_c = np.empty(T * K)
+    n = 0
+    refind2 = (weak_refind * base) ** 2
+    for t in range(T):
+        g2 = gate[t] * gate[t]
+        s = gate[t] / 3.0
+        log_s = 6.0 * np.log(s)
+        for k in range(K):
+            d2 = ((predicted[t, 0] - xyz[k, 0]) ** 2 + (predicted[t, 1] - xyz[k, 1]) ** 2
+                  + (predicted[t, 2] - xyz[k, 2]) ** 2)
+            if not d2 <= g2:
+                continue
+            if weak[k] and not d2 <= base * base:
+                continue
+            merged = False
+            for c in range(C):
+                if areas[k, c] > merge_ratio * track_area[t, c]:
+                    merged = True
+                    break
+            if merged:
+                continue
+            checked = 0
+            consistent = 0
+            for j in range(T):
+                if rigid[t, j] and usable[j]:
+                    checked += 1
+                    dist = np.sqrt((xyz[k, 0] - predicted[j, 0]) ** 2
+                                   + (xyz[k, 1] - predicted[j, 1]) ** 2
+                                   + (xyz[k, 2] - predicted[j, 2]) ** 2)
+                    if abs(dist - mean[t, j]) <= 3.0 * spread[t, j] + vote_tolerance:
+                        consistent += 1
+            if consistent != checked:
+                continue
+            fresh = age[t] <= hold and d2 <= refind2
+            if not (checked > 0 or age[t] == 0 or not weak[k] or fresh):
+                continue
+            out_t[n] = t
+            out_k[n] = k
+            out_c[n] = d2 / (s * s) + log_s + extra[t] - 8.0 * consistent
+            n += 1
+    return out_t[:n], out_k[:n], out_c[:n]
+
+
+@_kernel
+def rigid_keep(rows: np.ndarray, xyz: np.ndarray, rigid: np.ndarray, mean: np.ndarray,
+               spread: np.ndarray, tolerance: float) -> np.ndarray:
+    """(n,) which matches (track ``rows``, points ``xyz`` (n, 3)) keep their distances to
+    their matched rigid partners more often than not (votes weighted by the inverse of
+    three spreads plus ``tolerance``); the worst is unmatched first, then the rest again."""
+    n = len(rows)
+    weight = np.zeros((n, n))
+    off = np.zeros((n, n), np.bool_)
+    any_rigid = False
+    for a in range(n):
+        for b in range(n):
+            i, j = rows[a], rows[b]
+            if not rigid[i, j]:
+                continue
+            any_rigid = True
+            allowed = 3.0 * spread[i, j] + tolerance
+            d = np.sqrt((xyz[a, 0] - xyz[b, 0]) ** 2 + (xyz[a, 1] - xyz[b, 1]) ** 2
+                        + (xyz[a, 2] - xyz[b, 2]) ** 2)
+            off[a, b] = abs(d - mean[i, j]) > allowed
+            weight[a, b] = 1.0 / allowed
+    keep = np.ones(n, np.bool_)
+    if not any_rigid:
+        return keep
+    for _ in range(n):
+        worst = -1
+        worst_score = -np.inf
+        for a in range(n):
+            if not keep[a]:
+                continue
+            wrong = 0.0
+            right = 0.0
+            for b in range(n):
+                if keep[b] and weight[a, b] > 0:
+                    if off[a, b]:
+                        wrong += weight[a, b]
+                    else:
+                        right += weight[a, b]
+            if wrong > right and wrong - right > worst_score:
+                worst, worst_score = a, wrong - right
+        if worst < 0:
+            break
+        keep[worst] = False
+    return keep
+
+
+@_kernel
+def update_tracks(rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray, areas: np.ndarray,
+                  predicted: np.ndarray, x: np.ndarray, v: np.ndarray, age: np.ndarray,
+                  seen_by: np.ndarray, hits: np.ndarray, evidence: np.ndarray,
+                  area: np.ndarray, offset: np.ndarray, dt: float, beta: float) -> None:
+    """Update the tracks ``rows`` with their points ``xyz`` (n, 3), in place: position,
+    alpha-beta velocity (the gap's mean velocity after a miss or on the second frame),
+    usual blob areas, counts; age every other track by a frame; refresh the (T, T, 3)
+    offsets of each measured track from the others (NaN from those not measured)."""
+    T = x.shape[0]
+    matched = np.zeros(T, np.bool_)
+    for a in range(len(rows)):
+        r = rows[a]
+        matched[r] = True
+        for c in range(area.shape[1]):
+            new, usual = areas[a, c], area[r, c]
+            if np.isnan(new):
+                continue
+            area[r, c] = new if np.isnan(usual) else 0.9 * usual + 0.1 * new
+        gap = age[r] + 1
+        young = hits[r] == 1
+        for d in range(3):
+            if gap > 1 or young:
+                v[r, d] = (xyz[a, d] - x[r, d]) / (dt * gap)
+            else:
+                v[r, d] += (beta / dt) * (xyz[a, d] - predicted[r, d])
+            x[r, d] = xyz[a, d]
+        age[r] = 0
+        seen_by[r] = n_cameras[a]
+        hits[r] += 1
+        evidence[r] += min(n_cameras[a] - 1, 3)
+    for r in range(T):
+        if not matched[r]:
+            age[r] += 1
+    for i in range(T):
+        if age[i] != 0:
+            continue
+        for j in range(T):
+            for d in range(3):
+                offset[i, j, d] = x[i, d] - x[j, d] if age[j] == 0 else np.nan
+
+
+@_kernel
+def split_contested(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, miss: np.ndarray,
+                    n_rows: int, n_cols: int) -> np.ndarray:
+    """(k,) int8 per candidate pair: 0 when it costs no less than its row's ``miss``
+    (dropped), 1 when its row and column have no other pair left, 2 when contested."""
+    per_row = np.zeros(n_rows, np.int64)
+    per_col = np.zeros(n_cols, np.int64)
+    kind = np.zeros(len(rows), np.int8)
+    for p in range(len(rows)):
+        if cost[p] < miss[rows[p]]:
+            kind[p] = 2
+            per_row[rows[p]] += 1
+            per_col[cols[p]] += 1
+    for p in range(len(rows)):
+        if kind[p] and per_row[rows[p]] == 1 and per_col[cols[p]] == 1:
+            kind[p] = 1
+    return kind
+
+
+@_kernel
+def _symmetric_eigen(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (3,), largest first, and eigenvectors (3, 3) (columns) of a symmetric
+    3 x 3 matrix, by Jacobi rotations (no LAPACK: quick to compile)."""
+    a = A.copy()
+    V = np.eye(3)
+    for _ in range(50):
+        off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+        if off <= 1e-30 * (a[0, 0] ** 2 + a[1, 1] ** 2 + a[2, 2] ** 2) or off == 0.0:
+            break
+        for pair in range(3):
+            p, q = (0, 0, 1)[pair], (1, 2, 2)[pair]
+            if a[p, q] == 0.0:
+                continue
+            theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
+            t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            for k in range(3):  # a <- J^T a J, V <- V J
+                akp, akq = a[k, p], a[k, q]
+                a[k, p], a[k, q] = c * akp - s * akq, s * akp + c * akq
+            for k in range(3):
+                apk, aqk = a[p, k], a[q, k]
+                a[p, k], a[q, k] = c * apk - s * aqk, s * apk + c * aqk
+            for k in range(3):
+                vkp, vkq = V[k, p], V[k, q]
+                V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    w = np.array([a[0, 0], a[1, 1], a[2, 2]])
+    for i in range(2):  # sort, largest first
+        for j in range(2 - i):
+            if w[j] < w[j + 1]:
+                w[j], w[j + 1] = w[j + 1], w[j]
+                for k in range(3):
+                    V[k, j], V[k, j + 1] = V[k, j + 1], V[k, j]
+    return w, V
+
+
+@_kernel
+def _rigid_carry(now: np.ndarray, off: np.ndarray, keep: np.ndarray, out: np.ndarray
+                 ) -> np.ndarray:
+    """Into ``out`` (3,): the point that keeps its offsets ``off`` (p, 3) from the kept
+    partners, now at ``now`` (p, 3), under their best rigid motion (Kabsch); returns how
+    far each partner is from where that motion puts it (inf for those not kept)."""
+    p = now.shape[0]
+    m = 0
+    mean_then = np.zeros(3)
+    mean_now = np.zeros(3)
+    for j in range(p):
+        if keep[j]:
+            m += 1
+            for d in range(3):
+                mean_then[d] -= off[j, d]
+                mean_now[d] += now[j, d]
+    mean_then /= m
+    mean_now /= m
+    H = np.zeros((3, 3))
+    for j in range(p):
+        if keep[j]:
+            for r in range(3):
+                for c in range(3):
+                    H[r, c] += (-off[j, r] - mean_then[r]) * (now[j, c] - mean_now[c])
+    # H = U S V^T: V from the eigenvectors of H^T H, U = H V / S (the third, when the
+    # points are coplanar, completes the frame).
+    G = np.zeros((3, 3))  # H^T H
+    for r in range(3):
+        for c in range(3):
+            G[r, c] = H[0, r] * H[0, c] + H[1, r] * H[1, c] + H[2, r] * H[2, c]
+    _, V = _symmetric_eigen(G)
+    U = np.zeros((3, 3))
+    for i in range(2):
+        u = np.zeros(3)
+        for r in range(3):
+            u[r] = H[r, 0] * V[0, i] + H[r, 1] * V[1, i] + H[r, 2] * V[2, i]
+        norm = np.sqrt((u * u).sum())
+        if norm > 0:
+            U[:, i] = u / norm
+    U[0, 2] = U[1, 0] * U[2, 1] - U[2, 0] * U[1, 1]
+    U[1, 2] = U[2, 0] * U[0, 1] - U[0, 0] * U[2, 1]
+    U[2, 2] = U[0, 0] * U[1, 1] - U[1, 0] * U[0, 1]
+    R = np.zeros((3, 3))
+    for r in range(3):
+        for c in range(3):
+            R[r, c] = V[r, 0] * U[c, 0] + V[r, 1] * U[c, 1] + V[r, 2] * U[c, 2]
+    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
+           - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+    if det < 0:  # a reflection: flip the least certain axis
+        for r in range(3):
+            for c in range(3):
+                R[r, c] -= 2.0 * V[r, 2] * U[c, 2]
+    miss = np.full(p, np.inf)
+    for j in range(p):
+        if not keep[j]:
+            continue
+        e = 0.0
+        for r in range(3):
+            moved = mean_now[r]
+            for c in range(3):
+                moved += R[r, c] * (-off[j, c] - mean_then[c])
+            e += (moved - now[j, r]) ** 2
+        miss[j] = np.sqrt(e)
+    for r in range(3):
+        out[r] = mean_now[r]
+        for c in range(3):
+            out[r] -= R[r, c] * mean_then[c]
+    return miss
+
+
+@_kernel
+def _carry(now: np.ndarray, off: np.ndarray, tolerance: float) -> np.ndarray:
+    """(3,) where partners now at ``now`` (p, 3) put a point that had offsets ``off`` (p, 3)
+    from them, NaN when they disagree by more than ``tolerance``: three or more (not
+    nearly collinear) by a rigid fit, refitted without the worst partner while one misses
+    by more than ``tolerance``; fewer by the mean of the carried offsets."""
+    p = now.shape[0]
+    keep = np.ones(p, np.bool_)
+    out = np.zeros(3)
+    m = p
+    while m >= 3:
+        mean = np.zeros(3)
+        for j in range(p):
+            if keep[j]:
+                mean += off[j]
+        mean /= m
+        S = np.zeros((3, 3))
+        for j in range(p):
+            if keep[j]:
+                for r in range(3):
+                    for c in range(3):
+                        S[r, c] += (off[j, r] - mean[r]) * (off[j, c] - mean[c])
+        sv, _ = _symmetric_eigen(S)  # squared singular values of the centred offsets
+        if np.sqrt(max(sv[1], 0.0)) <= 0.2 * np.sqrt(max(sv[0], 0.0)):
+            break
+        miss = _rigid_carry(now, off, keep, out)
+        worst = np.argmax(miss)
+        if miss[worst] <= tolerance:
+            return out
+        keep[worst] = False
+        m -= 1
+    for d in range(3):
+        lo, hi, total = np.inf, -np.inf, 0.0
+        for j in range(p):
+            if keep[j]:
+                e = now[j, d] + off[j, d]
+                lo, hi, total = min(lo, e), max(hi, e), total + e
+        if hi - lo > tolerance:
+            return np.full(3, np.nan)
+        out[d] = total / m
+    return out
+
+
+@_kernel
+def _two_spheres(a: np.ndarray, b: np.ndarray, ra: float, rb: float, guess: np.ndarray
+                 ) -> np.ndarray:
+    """(3,) the point at ``ra`` from ``a`` and ``rb`` from ``b`` (a circle) nearest ``guess``;
+    NaN when the spheres do not meet."""
+    axis = b - a
+    length = np.sqrt((axis * axis).sum())
+    if length < 1e-9:
+        return np.full(3, np.nan)
+    axis = axis / length
+    along = (length * length + ra * ra - rb * rb) / (2.0 * length)
+    radius2 = ra * ra - along * along
+    if radius2 < 0:
+        return np.full(3, np.nan)
+    centre = a + along * axis
+    out = guess - centre
+    out = out - (out * axis).sum() * axis
+    norm = np.sqrt((out * out).sum())
+    if norm < 1e-9:
+        return np.full(3, np.nan)
+    return centre + out * (np.sqrt(radius2) / norm)
+
+
+@_kernel
+def partner_prediction(rows: np.ndarray, predicted: np.ndarray, age: np.ndarray,
+                       confirmed: np.ndarray, offset: np.ndarray, rigid: np.ndarray,
+                       mean: np.ndarray, spread: np.ndarray, tolerance: float,
+                       n_partners: int) -> np.ndarray:
+    """(len(rows), 3): where rigid partners say each coasting track ``rows`` is in the
+    coming frame, NaN where they cannot say (see :meth:`Tracks3D.predict`).
+
+    Each track's partners are its ``n_partners`` steadiest; those measured in the
+    last frame (``age`` 1 counted to the coming frame) and confirmed, at their
+    ``predicted`` positions, carry it by its ``offset`` from them: three or more
+    by a rigid fit (``tolerance`` units), two by the point at its mean distances
+    from both nearest where their offsets put it.
+    """
+    T = predicted.shape[0]
+    out = np.full((len(rows), 3), np.nan)
+    chosen = np.empty(n_partners, np.int64)
+    for i in range(len(rows)):
+        row = rows[i]
+        k = 0  # the steadiest partners, by insertion into a short sorted list
+        for j in range(T):
+            if not rigid[row, j]:
+                continue
+            q = min(k, n_partners - 1) if k == n_partners else k
+            if k == n_partners and spread[row, j] >= spread[row, chosen[q]]:
+                continue
+            while q > 0 and spread[row, chosen[q - 1]] > spread[row, j]:
+                chosen[q] = chosen[q - 1]
+                q -= 1
+            chosen[q] = j
+            k = min(k + 1, n_partners)
+        use = np.empty(k, np.int64)
+        m = 0
+        for q in range(k):
+            j = chosen[q]
+            finite = (np.isfinite(offset[row, j, 0]) and np.isfinite(offset[row, j, 1])
+                      and np.isfinite(offset[row, j, 2]))
+            if finite and age[j] == 1 and confirmed[j]:
+                use[m] = j
+                m += 1
+        if m >= 3:
+            now = np.empty((m, 3))
+            off = np.empty((m, 3))
+            for q in range(m):
+                now[q] = predicted[use[q]]
+                off[q] = offset[row, use[q]]
+            out[i] = _carry(now, off, tolerance)
+        if m == 2 or (m >= 3 and not np.isfinite(out[i]).all()):
+            pa, pb = use[0], use[1]
+            guess = 0.5 * (predicted[pa] + offset[row, pa] + predicted[pb] + offset[row, pb])
+            out[i] = _two_spheres(predicted[pa].copy(), predicted[pb].copy(), mean[row, pa],
+                                  mean[row, pb], guess)
+    return out
+
+
+@_kernel
+def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
+                       partner_rows: np.ndarray, distance: np.ndarray, spread: np.ndarray,
+                       record_area: np.ndarray, position: np.ndarray, reach: np.ndarray,
+                       predicted: np.ndarray, coasting: np.ndarray, where_now: np.ndarray,
+                       usable: np.ndarray, merge_ratio: float, tolerance: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which new tracks may continue which lost or coasting ones (see
+    :meth:`Tracks3D._reacquire`): (new-track indices, record indices, scores).
+
+    New tracks: ``x`` (R, 3) positions, ``area`` (R, C) blob areas, ``seen_by``
+    (R,) cameras. Records: ``partner_rows`` (L, P) rows of their partners (-1:
+    none or gone), with the ``distance`` and ``spread`` (L, P) kept to each,
+    ``record_area`` (L, C), and either (``coasting``) two predictions
+    ``predicted`` (L, 2, 3) within ``reach`` (L,), or a last ``position`` (L, 3)
+    within ``reach``. ``where_now`` (T, 3) is each track's position now;
+    ``usable`` (T,) the partners that can be asked. The score is the mean
+    deviation of the partner distances in units of three spreads plus ``tolerance``.
+    """
+    R, L, P, C = x.shape[0], partner_rows.shape[0], partner_rows.shape[1], area.shape[1]
+    out_i = np.empty(R * L, np.int64)
+    out_j = np.empty(R * L, np.int64)
+    out_s = np.empty(R * L)
+    n = 0
+    for j in range(L):
+        n_partners = 0
+        for q in range(P):
+            p = partner_rows[j, q]
+            if p >= 0 and usable[p]:
+                n_partners += 1
+        if n_partners == 0 and not coasting[j]:
+            continue
+        for i in range(R):
+            if coasting[j]:
+                gap = np.inf
+                for m in range(2):
+                    g = np.sqrt((x[i, 0] - predicted[j, m, 0]) ** 2
+                                + (x[i, 1] - predicted[j, m, 1]) ** 2
+                                + (x[i, 2] - predicted[j, m, 2]) ** 2)
+                    gap = min(gap, g)
+            else:
+                gap = np.sqrt((x[i, 0] - position[j, 0]) ** 2 + (x[i, 1] - position[j, 1]) ** 2
+                              + (x[i, 2] - position[j, 2]) ** 2)
+            near = gap <= reach[j]
+            if not near:
+                continue
+            close = coasting[j]
+            merged = False
+            for c in range(C):
+                if area[i, c] > merge_ratio * record_area[j, c]:
+                    merged = True
+                    break
+            if merged:
+                continue
+            fits = True
+            score = 0.0
+            for q in range(P):
+                p = partner_rows[j, q]
+                if p < 0 or not usable[p]:
+                    continue
+                d = np.sqrt((x[i, 0] - where_now[p, 0]) ** 2 + (x[i, 1] - where_now[p, 1]) ** 2
+                            + (x[i, 2] - where_now[p, 2]) ** 2)
+                deviation = abs(d - distance[j, q]) / (3.0 * spread[j, q] + tolerance)
+                if not deviation <= 1.0:
+                    fits = False
+                    break
+                score += deviation
+            if not fits:
+                continue
+            if n_partners == 1 and not (seen_by[i] >= 3 or close):
+                continue
+            if n_partners == 0 and not close:
+                continue
+            out_i[n] = i
+            out_j[n] = j
+            out_s[n] = score / max(n_partners, 1)
+            n += 1
+    return out_i[:n], out_j[:n], out_s[:n]
