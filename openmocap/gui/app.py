@@ -11,9 +11,12 @@ from pathlib import Path
 from openmocap.session import Message, Session, synthetic_session
 from openmocap.settings import Settings
 
-GUI_MODE = "labelled"
-"""The reconstruction the window starts with: the original's (labels followed by a 2D tracker
-per camera, what the operator's clicks drive). The parameters panel switches to "tracks"."""
+GUI_MODE = "tracks"
+"""The reconstruction the window starts with, as ``openmocap process``'s: markers matched
+across cameras and tracked in 3D, an operator's click naming the track of its POI. (On the
+packaged walk, the original's per-camera 2D tracking, "labelled", leaves the wrist labels more
+than 20 mm off their markers in about half the frames, as the hands swing past the hips; the
+3D tracks never: see ``openmocap demo``.) The parameters panel switches to "labelled"."""
 SWITCH_INTERVAL_S = 0.0005
 """The interpreter's thread switch interval while the window runs (Python's default: 5 ms)."""
 
