@@ -101,7 +101,8 @@ class TracksSettings:
     """Velocity gain of the alpha-beta filter (alpha is 1: the position is the measurement)."""
     birth_evidence: int = 3
     """A new track is confirmed once the cameras of its points, less one each frame (at most
-    3 a frame), add up to this: at once for 4 cameras, after 3 frames for 2."""
+    3 a frame), add up to this, and not before its third frame (``tracks3d.BIRTH_FRAMES``):
+    a 2-frame glimpse never becomes a marker."""
     rigid_mm: float = 3.0
     """Two tracks whose distance varies less than this (standard deviation) are rigid partners."""
     rigid_frames: int = 25
