@@ -6,14 +6,19 @@ import argparse
 import importlib
 import sys
 import tempfile
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
 from openmocap.errors import InputError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+SLOW_START_S = 5.0
+"""Seconds without progress after which a progress bar explains the wait (compilation)."""
 
-COMMAND_MODULES: tuple[str, ...] = ("openmocap.capture_command", "openmocap.calibration.command")
+COMMAND_MODULES: tuple[str, ...] = (
+    "openmocap.capture_command", "openmocap.calibration.command", "openmocap.batch_command",
+)
 """Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
 ``func`` (taking the parsed arguments, returning an exit status) as a default."""
 
@@ -265,8 +270,14 @@ def _demo(args: argparse.Namespace) -> int:
         status = main(["process", str(take), "-o", str(output), *quiet])
         if status:
             return status
-        report = evaluate_take(take, output)
-        print(report.summary())
+        print(f"3D tracks (the default):\n  {evaluate_take(take, output).summary()}")
+        # The original's way, for comparison.
+        original = take.with_name(take.name + "_labelled.trc")
+        status = main(["process", str(take), "-o", str(original), "--mode", "labelled", *quiet])
+        if status:
+            return status
+        print("per-camera 2D tracking (the original's):\n  "
+              f"{evaluate_take(take, original).summary()}")
     return EXIT_OK
 
 
@@ -278,21 +289,36 @@ def _gui(args: argparse.Namespace) -> int:
 
 
 class _progress:
-    """A tqdm bar on stderr that also serves as a render progress callback."""
+    """A tqdm bar on stderr that also serves as a render progress callback.
+
+    If nothing has moved after :data:`SLOW_START_S`, it says why: the first run after
+    installing compiles the numeric kernels.
+    """
 
     def __init__(self, what: str, unit: str, total: int | None = None) -> None:
         from tqdm import tqdm
 
         self.bar = tqdm(total=total, desc=what, unit=unit, file=sys.stderr, leave=False)
+        self._note = threading.Timer(SLOW_START_S, self._slow_start)
+        self._note.daemon = True
+        self._note.start()
+
+    def _slow_start(self) -> None:
+        if self.bar.n == 0:
+            self.bar.write("openmocap: starting (the first run after installing compiles the "
+                           "numeric kernels: about a minute, once)", file=sys.stderr)
 
     def __call__(self, done: int, total: int) -> None:
         self.bar.total = total
-        self.bar.update(done - self.bar.n)
+        self.update(done - self.bar.n)
 
     def update(self, n: int) -> None:
+        if n:
+            self._note.cancel()
         self.bar.update(n)
 
     def close(self) -> None:
+        self._note.cancel()
         self.bar.close()
 
 

@@ -13,16 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
+from openmocap.calibration.camera import Calibration
 from openmocap.calibration.io import load_calibration
 from openmocap.cameras.playback import PlaybackCamera
 from openmocap.core import Core, RunSummary
 from openmocap.errors import InputError
-from openmocap.labels.labels_file import label_names, read_labels
+from openmocap.labels.labels_file import Labels, label_names, read_labels
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
-from openmocap.take import open_take
+from openmocap.take import Take, open_take
 from openmocap.types import Markers3D
 
 
@@ -36,6 +37,8 @@ class ProcessResult:
     """Things the user should know that did not stop the processing (printed by the CLI)."""
     filled: Path | None = None
     """The sidecar listing the filled gaps (``--fill-gaps``), if any."""
+    mean_residual: float = float("nan")
+    """Mean reprojection error of the written (measured) samples, px; NaN when none."""
 
     @property
     def camera_frames_per_second(self) -> float:
@@ -65,6 +68,34 @@ def make_writer(
     if skeleton is not None and "skeleton" in inspect.signature(writer_class).parameters:
         return writer_class(output, names, rate, units, skeleton=skeleton)
     return writer_class(output, names, rate, units)
+
+
+def _inputs(take: Take, calibration: str | Path | None, labels: str | Path | None,
+            settings: Settings, use_labels: bool,
+            allowed_names: tuple[list[str], str] | None
+            ) -> tuple[Calibration, Labels, Path, Path]:
+    """The take's rig and first-frame labels (the given files, else the take's own), and
+    the two files' paths."""
+    calibration_path = Path(calibration) if calibration else take.calibration_path
+    if not calibration_path.exists():
+        raise InputError(calibration_path, "calibration file not found (give --calibration)")
+    rig = load_calibration(calibration_path)
+    labels_path = Path(labels) if labels else take.labels_path
+    if labels and not use_labels:
+        raise InputError("--no-labels", "cannot be given with --labels")
+    if (labels_path.exists() and use_labels) or labels:
+        clicks = read_labels(labels_path)
+    elif settings.reconstruction.mode == "tracks":
+        clicks = {}
+    else:
+        raise InputError(labels_path, "no labels: the labelled mode needs them (give --labels, "
+                         "or use reconstruction.mode = \"tracks\")")
+    if allowed_names is not None:
+        names, source = allowed_names
+        unknown = [n for n in label_names(clicks) if n not in names]
+        if unknown:
+            raise InputError(labels_path, f"label {unknown[0]!r} is not a name in {source}")
+    return rig, clicks, calibration_path, labels_path
 
 
 def process_take(
@@ -106,25 +137,8 @@ def process_take(
     take = open_take(take_path, rate)
     if n_frames is not None and n_frames < 1:
         raise InputError("--frames", f"must be at least 1, got {n_frames}")
-    calibration_path = Path(calibration) if calibration else take.calibration_path
-    if not calibration_path.exists():
-        raise InputError(calibration_path, "calibration file not found (give --calibration)")
-    rig = load_calibration(calibration_path)
-    labels_path = Path(labels) if labels else take.labels_path
-    if labels and not use_labels:
-        raise InputError("--no-labels", "cannot be given with --labels")
-    if (labels_path.exists() and use_labels) or labels:
-        clicks = read_labels(labels_path)
-    elif settings.reconstruction.mode == "tracks":
-        clicks = {}
-    else:
-        raise InputError(labels_path, "no labels: the labelled mode needs them (give --labels, "
-                         "or use reconstruction.mode = \"tracks\")")
-    if allowed_names is not None:
-        names, source = allowed_names
-        unknown = [n for n in label_names(clicks) if n not in names]
-        if unknown:
-            raise InputError(labels_path, f"label {unknown[0]!r} is not a name in {source}")
+    rig, clicks, calibration_path, labels_path = _inputs(
+        take, calibration, labels, settings, use_labels, allowed_names)
     tracks_mode = settings.reconstruction.mode == "tracks"
     labeller_template = None
     if template is not None:
@@ -146,17 +160,50 @@ def process_take(
     callback = None if on_frame is None else (lambda i, markers, views: on_frame(i + 1, total))
     if not offline:
         writer = make_writer(fmt, output, core.names, take.rate, rig.units, skeleton)
-        summary = core.run([writer], callback)
+        residuals = _ResidualMean(output, core.names, take.rate, rig.units)
+        summary = core.run([writer, residuals], callback)
         decode = sum(c.decode_seconds for c in cameras)
-        return ProcessResult(output, summary, len(cameras), decode)
+        return ProcessResult(output, summary, len(cameras), decode,
+                             mean_residual=residuals.mean)
     collector = _Collector(output, core.names, take.rate, rig.units)
     summary = core.run([collector], callback)
     names, xyz, residual = collector.table()
+    decode = sum(c.decode_seconds for c in cameras)
+    return write_markers(
+        names, xyz, residual, output, summary, len(cameras), decode, fmt=fmt, rate=take.rate,
+        units=rig.units, n_cameras=len(rig), labelled=set(label_names(clicks)),
+        skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps)
+
+
+def write_markers(
+    names: list[str],
+    xyz: np.ndarray,
+    residual: np.ndarray,
+    output: Path,
+    summary: RunSummary,
+    cameras: int,
+    decode_seconds: float,
+    *,
+    fmt: str,
+    rate: float,
+    units: str,
+    n_cameras: int,
+    labelled: set[str],
+    skeleton: Skeleton | None = None,
+    template=None,
+    fill_gaps: int | None = None,
+) -> ProcessResult:
+    """The offline end of :func:`process_take`: name from ``template``, fill gaps, write.
+
+    ``names`` and ``xyz`` (F, n, 3), ``residual`` (F, n) px are a whole take's
+    markers (NaN where missing), ``labelled`` the names that came from labels
+    (a template leaves them alone), ``n_cameras`` the rig's cameras.
+    """
+    labeller_template = template
     warnings: list[str] = []
     if labeller_template is not None:
         names, xyz, residual = _name_from_template(
-            names, xyz, residual, set(label_names(clicks)),
-            labeller_template, warnings)
+            names, xyz, residual, labelled, labeller_template, warnings)
     mask = np.zeros(xyz.shape[:2], bool)
     gaps = []
     if fill_gaps is not None:
@@ -164,13 +211,13 @@ def process_take(
 
         filled = fill(xyz, fill_gaps)
         xyz, mask, gaps = filled.xyz, filled.mask, filled.gaps
-    writer = make_writer(fmt, output, names, take.rate, rig.units, skeleton)
+    writer = make_writer(fmt, output, names, rate, units, skeleton)
     # Writers that can flag filled samples themselves (C3D: residual, CSV: a column) are
     # told which; the sidecar lists them for every format (TRC has no place for them).
     flags = "filled" in inspect.signature(writer.write).parameters
     sidecar = None
     try:
-        n_cams = len(rig)
+        n_cams = n_cameras
         for f in range(len(xyz)):
             markers = Markers3D(list(names), xyz[f], residual[f],
                                 np.zeros((len(names), n_cams), bool))
@@ -191,8 +238,98 @@ def process_take(
             sidecar.unlink(missing_ok=True)
         raise
     summary.names = list(names)
+    measured = np.isfinite(residual) & ~mask
+    mean = float(residual[measured].mean()) if measured.any() else float("nan")
+    return ProcessResult(output, summary, cameras, decode_seconds, warnings, sidecar, mean)
+
+
+@dataclass
+class TakeChunk:
+    """Frames ``start`` to ``stop`` of a take, tracked as if the take began at ``start``."""
+
+    start: int
+    stop: int
+    names: list[str]
+    xyz: np.ndarray
+    """(stop - start, n, 3) positions in the calibration's units, NaN where missing."""
+    residual: np.ndarray
+    """(stop - start, n) RMS reprojection error, px."""
+    summary: RunSummary
+    cameras: int
+    decode_seconds: float
+    rate: float
+    units: str
+    n_cameras: int
+    """Cameras of the rig."""
+    labelled: list[str]
+    """Names that came from the labels (only a chunk at frame 0 has them)."""
+    born: np.ndarray
+    """(n,) the chunk's frame (from 0) at which each column appeared."""
+
+
+def take_frames(take_path: str | Path, rate: float | None = None) -> int:
+    """How many frames a take has (its shortest camera's)."""
+    return open_take(take_path, rate).n_frames
+
+
+def process_chunk(
+    take_path: str | Path,
+    start: int,
+    stop: int,
+    *,
+    calibration: str | Path | None = None,
+    labels: str | Path | None = None,
+    settings: Settings | None = None,
+    rate: float | None = None,
+    allowed_names: tuple[list[str], str] | None = None,
+    use_labels: bool = True,
+) -> TakeChunk:
+    """Frames ``[start, stop)`` of a take through the same pipeline as :func:`process_take`
+    (tracks mode only), kept in memory rather than written.
+
+    The chunk is tracked as a take of its own that begins at ``start``: labels
+    bind to frame 0's POIs, so only the chunk at ``start = 0`` uses them.
+    """
+    settings = settings or Settings()
+    if settings.reconstruction.mode != "tracks":
+        raise InputError("--chunks", "needs reconstruction.mode = \"tracks\" (the labelled "
+                         "mode follows frame 0's labels from frame to frame)")
+    take = open_take(take_path, rate)
+    if not 0 <= start < stop:
+        raise ValueError(f"frames [{start}, {stop}) are not a range")
+    rig, clicks, calibration_path, labels_path = _inputs(
+        take, calibration, labels, settings, use_labels, allowed_names)
+    if start > 0:
+        clicks = {}
+    cameras = [_RangeCamera(take, name, start, stop) for name in take.cameras]
+    core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
+    collector = _Collector(take.path, core.names, take.rate, rig.units)
+    summary = core.run([collector])
+    names, xyz, residual = collector.table()
     decode = sum(c.decode_seconds for c in cameras)
-    return ProcessResult(output, summary, len(cameras), decode, warnings, sidecar)
+    return TakeChunk(start, start + len(xyz), names, xyz, residual, summary, len(cameras),
+                     decode, take.rate, rig.units, len(rig), label_names(clicks),
+                     collector.born())
+
+
+class _RangeCamera(PlaybackCamera):
+    """Frames ``[start, stop)`` of a take's camera, numbered from 0."""
+
+    def __init__(self, take: Take, name: str, start: int, stop: int) -> None:
+        self.start = 0
+        super().__init__(take, name, stop)
+        self.start = min(start, self.n_frames)
+        self.n_frames -= self.start
+        if self._files is not None:
+            self._files = self._files[self.start:]
+
+    def open(self) -> None:
+        super().open()
+        if self._video is not None:
+            for _ in range(self.start):  # frame by frame: exact, unlike a seek
+                if not self._video.grab():
+                    raise InputError(self.source, "cannot decode the video up to frame "
+                                     f"{self.start}")
 
 
 class _Collector(MarkerWriter):
@@ -215,6 +352,11 @@ class _Collector(MarkerWriter):
     def abort(self, keep_partial: bool = False) -> None:
         self.frames = []
 
+    def born(self) -> np.ndarray:
+        """(n,) the first frame each name was written in."""
+        counts = np.array([k for k, _, _ in self.frames], np.int64)
+        return np.searchsorted(counts, np.arange(len(self.names)), side="right")
+
     def table(self) -> tuple[list[str], np.ndarray, np.ndarray]:
         """(names, (F, n, 3) positions, (F, n) residuals), NaN where missing."""
         n = len(self.names)
@@ -223,6 +365,31 @@ class _Collector(MarkerWriter):
         for f, (k, x, r) in enumerate(self.frames):
             xyz[f, :k], residual[f, :k] = x, r
         return list(self.names), xyz, residual
+
+
+class _ResidualMean(MarkerWriter):
+    """Writes nothing: sums the residuals of the measured samples, for the summary."""
+
+    def __init__(self, path: str | Path, names: list[str], rate: float, units: str = "mm"
+                 ) -> None:
+        super().__init__(path, names, rate, units)
+        self.total = 0.0
+        self.count = 0
+
+    def write(self, markers: Markers3D) -> None:
+        ok = np.isfinite(markers.residual)
+        self.total += float(markers.residual[ok].sum())
+        self.count += int(ok.sum())
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else float("nan")
+
+    def close(self) -> None:
+        pass
+
+    def abort(self, keep_partial: bool = False) -> None:
+        pass
 
 
 def _name_from_template(names: list[str], xyz: np.ndarray, residual: np.ndarray,
