@@ -27,6 +27,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from openmocap.reconstruction.triangulation import undistort_pixel
+
 _kernel = njit(cache=True, nogil=True, error_model="numpy")
 
 # Indices into the parameter vector of :func:`match_frame`.
@@ -63,39 +65,10 @@ def _undistort(xy, camera, K, dist, step_tolerance, normal):
     (n, 2), as :func:`~openmocap.reconstruction.triangulation.undistort_points` (NaN where the
     distortion cannot be inverted)."""
     for g in range(len(xy)):
-        c = camera[g]
-        fx, fy = K[c, 0, 0], K[c, 1, 1]
-        yd = (xy[g, 1] - K[c, 1, 2]) / fy
-        xd = (xy[g, 0] - K[c, 0, 2] - K[c, 0, 1] * yd) / fx
-        k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
-        if k1 == 0 and k2 == 0 and p1 == 0 and p2 == 0 and k3 == 0:
-            normal[g, 0], normal[g, 1] = xd, yd
-            continue
-        x, y = xd, yd
-        for _ in range(_UNDISTORT_ITERATIONS):
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = 2 * (k1 + r2 * (2 * k2 + 3 * k3 * r2))
-            ex = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
-            ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
-            jxx = radial + x * x * dradial + 2 * p1 * y + 6 * p2 * x
-            jxy = x * y * dradial + 2 * p1 * x + 2 * p2 * y
-            jyy = radial + y * y * dradial + 6 * p1 * y + 2 * p2 * x
-            det = jxx * jyy - jxy * jxy
-            dx = (jyy * ex - jxy * ey) / det
-            dy = (jxx * ey - jxy * ex) / det
-            x -= dx
-            y -= dy
-            if not abs(dx) + abs(dy) > step_tolerance:
-                break
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        bx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        by = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        miss = np.hypot((bx - xd) * fx, (by - yd) * fy)
-        if not miss <= _UNDISTORT_TOLERANCE_PX:
-            x = y = np.nan
-        normal[g, 0], normal[g, 1] = x, y
+        normal[g, 0], normal[g, 1] = undistort_pixel(
+            K, dist, camera[g], xy[g, 0], xy[g, 1], _UNDISTORT_ITERATIONS,
+            _UNDISTORT_TOLERANCE_PX, step_tolerance,
+        )
 
 
 # --- small building blocks (plain loops: numba compiles these quickly) ----------------------

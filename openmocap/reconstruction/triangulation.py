@@ -508,43 +508,50 @@ def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, mi
 
 
 @_kernel
+def undistort_pixel(K, dist, c, u, v, max_iterations, tolerance_px, step_tolerance):
+    """Distorted pixel (u, v) of camera ``c`` -> undistorted normalised (x, y), by Newton's
+    method: NaN where the solution does not map back within ``tolerance_px`` pixels (the
+    distortion is too strong to invert there, or it diverged). For kernels; see
+    :func:`undistort_points`."""
+    fx, fy = K[c, 0, 0], K[c, 1, 1]
+    k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
+    yd = (v - K[c, 1, 2]) / fy
+    xd = (u - K[c, 0, 2] - K[c, 0, 1] * yd) / fx
+    if not (np.isfinite(xd) and np.isfinite(yd)):
+        return np.nan, np.nan
+    x, y = xd, yd
+    for _ in range(max_iterations):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = 2 * (k1 + r2 * (2 * k2 + 3 * k3 * r2))  # d radial / d r, over r
+        ex = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+        ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+        jxx = radial + x * x * dradial + 2 * p1 * y + 6 * p2 * x
+        jxy = x * y * dradial + 2 * p1 * x + 2 * p2 * y
+        jyy = radial + y * y * dradial + 6 * p1 * y + 2 * p2 * x
+        det = jxx * jyy - jxy * jxy
+        dx = (jyy * ex - jxy * ey) / det
+        dy = (jxx * ey - jxy * ex) / det
+        x -= dx
+        y -= dy
+        if not abs(dx) + abs(dy) > step_tolerance:
+            break
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    bx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    by = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    if np.hypot((bx - xd) * fx, (by - yd) * fy) <= tolerance_px:
+        return x, y
+    return np.nan, np.nan
+
+
+@_kernel
 def _undistort(K, dist, pixels, max_iterations, tolerance_px, out):
     """:func:`undistort_points` into ``out`` (C, N, 2), by Newton's method per point."""
     step_tolerance = 1e-3 * tolerance_px / K[:, 0, 0].max()
     for c in range(pixels.shape[0]):
-        fx, fy = K[c, 0, 0], K[c, 1, 1]
-        k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
         for n in range(pixels.shape[1]):
-            yd = (pixels[c, n, 1] - K[c, 1, 2]) / fy
-            xd = (pixels[c, n, 0] - K[c, 0, 2] - K[c, 0, 1] * yd) / fx
-            x, y = xd, yd
-            if not (np.isfinite(x) and np.isfinite(y)):
-                out[c, n, 0] = np.nan
-                out[c, n, 1] = np.nan
-                continue
-            for _ in range(max_iterations):
-                r2 = x * x + y * y
-                radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                dradial = 2 * (k1 + r2 * (2 * k2 + 3 * k3 * r2))  # d radial / d r, over r
-                ex = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
-                ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
-                jxx = radial + x * x * dradial + 2 * p1 * y + 6 * p2 * x
-                jxy = x * y * dradial + 2 * p1 * x + 2 * p2 * y
-                jyy = radial + y * y * dradial + 6 * p1 * y + 2 * p2 * x
-                det = jxx * jyy - jxy * jxy
-                dx = (jyy * ex - jxy * ey) / det
-                dy = (jxx * ey - jxy * ex) / det
-                x -= dx
-                y -= dy
-                if not abs(dx) + abs(dy) > step_tolerance:
-                    break
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            bx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            by = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            if np.hypot((bx - xd) * fx, (by - yd) * fy) <= tolerance_px:
-                out[c, n, 0] = x
-                out[c, n, 1] = y
-            else:  # distortion too strong to invert there, or diverged
-                out[c, n, 0] = np.nan
-                out[c, n, 1] = np.nan
+            out[c, n, 0], out[c, n, 1] = undistort_pixel(
+                K, dist, c, pixels[c, n, 0], pixels[c, n, 1], max_iterations, tolerance_px,
+                step_tolerance,
+            )
