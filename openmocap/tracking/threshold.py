@@ -513,5 +513,9 @@ class ThresholdDetector(Detector):
     def detect(self, image: np.ndarray) -> POIs:
         image = _check_image(image)
         h, w = image.shape
-        low, high = self.settings.area_limits(w, h)
-        return detect_blobs(image, self.settings.threshold, low, high, self.settings.centroid)
+        settings = self.settings
+        low, high = settings.area_limits(w, h)
+        # detect_blobs without its checks, which the constructor made: this runs per frame.
+        xy, area = _detect(image, int(settings.threshold), settings.centroid == "weighted",
+                           float(low), float(high))
+        return POIs(xy, area)
