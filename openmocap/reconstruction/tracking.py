@@ -30,6 +30,7 @@ from openmocap.reconstruction.base import Reconstructor
 from openmocap.reconstruction.correspondence import Correspondence, Points3D
 from openmocap.settings import ReconstructionSettings, TracksSettings
 from openmocap.tracking.tracks3d import TrackFrame, Tracks3D
+from openmocap.tracking.tracks3d_kernels import scatter_columns
 from openmocap.types import CameraView, Markers3D
 
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -252,16 +253,14 @@ class TrackingReconstructor(Reconstructor):
     def _markers(self, points: Points3D, frame: TrackFrame) -> Markers3D:
         tracks = self.tracks
         assert tracks is not None
-        n = len(tracks.columns)
-        C = self.correspondence.n_cameras
-        xyz = np.full((n, 3), np.nan)
-        residual = np.full(n, np.nan)
-        cameras = np.zeros((n, C), bool)
-        ok = frame.column >= 0
-        col = frame.column[ok]
-        xyz[col] = points.xyz[ok]
-        residual[col] = points.residual[ok]
-        cameras[col] = points.pois[ok] >= 0
+        if len(points) == 0:
+            n = len(tracks.columns)
+            return Markers3D(list(tracks.columns), np.full((n, 3), np.nan), np.full(n, np.nan),
+                             np.zeros((n, self.correspondence.n_cameras), bool))
+        xyz, residual, cameras = scatter_columns(
+            frame.column, np.ascontiguousarray(points.xyz, np.float64),
+            np.ascontiguousarray(points.residual, np.float64),
+            np.ascontiguousarray(points.pois, np.int64), len(tracks.columns))
         return Markers3D(list(tracks.columns), xyz, residual, cameras)
 
 

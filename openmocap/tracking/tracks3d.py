@@ -74,6 +74,9 @@ WEAK_REFIND = 0.5
 """A coasting track with no partner to ask re-finds its marker from a two-camera point only
 within this fraction of ``gate_mm`` of a fresh prediction (coasted no longer than
 ``hold_s``)."""
+_PACKED = ("partners", "distance", "spread", "area", "position", "predicted", "coasting",
+           "reach")
+"""What :meth:`Tracks3D._continuations` packs of each record."""
 
 
 @dataclass
@@ -226,21 +229,12 @@ class Tracks3D:
         if T == 0:
             self._predicted, self._gate = np.empty((0, 3)), np.empty(0)
             return self._predicted, self._gate
-        age = self.age + 1  # frames from the last measurement to the coming frame
-        hold = max(1, round(self.p.hold_s / self.dt))
-        moving = np.minimum(age, hold)
-        predicted = self.x + self.v * (self.dt * moving)[:, None]
-        gate = self.p.gate_mm + self.p.coast_gate_mm_s * self.dt * (age - 1)
-        coasting = np.flatnonzero(age > 1)
-        if len(coasting):
-            rigid, mean, spread = self.rigidity()
-            by_partners = kernels.partner_prediction(
-                coasting, predicted, age, self.confirmed, self.offset, rigid, mean, spread,
-                self.p.gate_mm * self.unit, N_PARTNERS)
-            ok = np.isfinite(by_partners).all(axis=1)
-            predicted[coasting[ok]] = by_partners[ok]
-            gate[coasting[ok]] = self.p.gate_mm
-        self._predicted, self._gate = predicted, np.minimum(gate, self.p.max_gate_mm)
+        rigid, mean, spread = self.rigidity()
+        self._predicted, self._gate = kernels.predict_tracks(
+            self.x, self.v, self.age, self.confirmed, self.offset, rigid, mean, spread, self.dt,
+            max(1, round(self.p.hold_s / self.dt)), float(self.p.gate_mm),
+            self.p.coast_gate_mm_s * self.dt, float(self.p.max_gate_mm),
+            self.p.gate_mm * self.unit, N_PARTNERS)
         return self._predicted, self._gate
 
     def step(self, points: Points3D, areas: np.ndarray | None = None) -> TrackFrame:
@@ -266,18 +260,19 @@ class Tracks3D:
         self._ensure_cameras(points.pois.shape[1])
         track_of_point = np.full(K, -1, np.int64)
         rows = cols = np.empty(0, np.intp)
+        n_cameras = points.n_cameras
         if T and K:
-            rows, cols = self._assign(points.xyz, areas, points.n_cameras)
+            rows, cols = self._assign(points.xyz, areas, n_cameras)
             rows, cols = self._check_rigid(rows, points.xyz[cols], cols)
         matched = np.zeros(T, bool)
         matched[rows] = True
-        self._update(rows, points.xyz[cols], points.n_cameras[cols], areas[cols])
+        self._update(rows, points.xyz[cols], n_cameras[cols], areas[cols])
         track_of_point[cols] = self.id[rows]
         self._bury(~matched)
         taken = np.zeros(K, bool)
         taken[cols] = True
         free = np.flatnonzero(~taken)
-        track_of_point[free] = self._spawn(points.xyz[free], points.n_cameras[free], areas[free])
+        track_of_point[free] = self._spawn(points.xyz[free], n_cameras[free], areas[free])
         return track_of_point
 
     def commit(self, points: Points3D, track_of_point: np.ndarray) -> TrackFrame:
@@ -286,11 +281,7 @@ class Tracks3D:
         born = self._confirm()
         self._update_pairs()
         self._predicted = np.empty((0, 3))
-        column = np.full(len(points), -1, np.int64)
-        rows_of = self._rows(track_of_point)
-        ok = rows_of >= 0
-        column[ok] = self.column[rows_of[ok]]
-        column[ok & ~self.confirmed[np.maximum(rows_of, 0)]] = -1
+        column = kernels.point_columns(self._rows(track_of_point), self.column, self.confirmed)
         return TrackFrame(track_of_point, column, born)
 
     def _ensure_cameras(self, n: int) -> None:
@@ -300,17 +291,23 @@ class Tracks3D:
 
     def _rows(self, track_ids: np.ndarray) -> np.ndarray:
         """Row of each track id in the state arrays, -1 for -1 or a dead track."""
-        out = np.full(len(track_ids), -1, np.int64)
         if len(self.id) == 0 or len(track_ids) == 0:
-            return out
-        track_ids = np.asarray(track_ids, np.int64)
-        order = np.argsort(self.id)
-        ids = self.id[order]
-        pos = np.minimum(np.searchsorted(ids, track_ids), len(order) - 1)
-        hit = ids[pos] == track_ids
-        out[hit] = order[pos[hit]]
+            return np.full(len(track_ids), -1, np.int64)
+        track_ids = np.ascontiguousarray(track_ids, np.int64)
+        out = kernels.track_rows(self.id, track_ids)  # ids ascend (tracks are appended)
+        order = ids = None
+        if len(out) and out[0] == -2:  # they do not: sort them
+            order = np.argsort(self.id)
+            ids = self.id[order]
+            pos = np.minimum(np.searchsorted(ids, track_ids), len(order) - 1)
+            hit = ids[pos] == track_ids
+            out = np.full(len(track_ids), -1, np.int64)
+            out[hit] = order[pos[hit]]
         if self._alias:  # ids of tracks continued by others (rare): follow them
-            for i in np.flatnonzero(~hit & (track_ids >= 0)).tolist():
+            if order is None:
+                order = np.argsort(self.id)
+                ids = self.id[order]
+            for i in np.flatnonzero((out < 0) & (track_ids >= 0)).tolist():
                 tid = self._resolve(int(track_ids[i]))
                 j = min(int(np.searchsorted(ids, tid)), len(ids) - 1)
                 if ids[j] == tid:
@@ -342,7 +339,7 @@ class Tracks3D:
             max(1, round(self.p.hold_s / self.dt)), WEAK_REFIND, extra)
         log_s = 6.0 * np.log(gate / 3.0)
         miss = 9.0 + log_s + extra + 1e-9
-        return gated_assignment(t, k, cost, miss, len(self.id), len(xyz))
+        return _matching(t, k, cost, miss, len(self.id), len(xyz))
 
     def rigidity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((T, T) bool rigid partners, (T, T) mean distance, (T, T) its spread), units."""
@@ -383,10 +380,14 @@ class Tracks3D:
     def _bury(self, unmatched: np.ndarray) -> None:
         limit = max(1, round(self.p.coast_s / self.dt))
         dead = unmatched & ((self.age > limit) | ~self.confirmed)
-        for row in np.flatnonzero(dead & self.confirmed & (self.column >= 0)):
-            self._remember(int(row))
-        for row in np.flatnonzero(dead & (self.column >= 0)):
-            self._owner[int(self.column[row])] = -1
+        if not dead.any():
+            return
+        named = dead & (self.column >= 0)
+        if named.any():
+            for row in np.flatnonzero(named & self.confirmed):
+                self._remember(int(row))
+            for row in np.flatnonzero(named):
+                self._owner[int(self.column[row])] = -1
         self._keep(~dead)
 
     def _remember(self, row: int) -> None:
@@ -414,10 +415,8 @@ class Tracks3D:
             value = getattr(self, name)
             if len(value) == len(keep):
                 setattr(self, name, np.ascontiguousarray(value[keep]))
-        rows = np.flatnonzero(keep)
-        ix = np.ix_(rows, rows)
-        for name in ("offset", "n_pair", "sum_d", "sum_d2"):  # C order, for the kernels
-            setattr(self, name, np.ascontiguousarray(getattr(self, name)[ix]))
+        self.offset, self.n_pair, self.sum_d, self.sum_d2 = kernels.keep_pairs(
+            np.flatnonzero(keep), self.offset, self.n_pair, self.sum_d, self.sum_d2)
 
     def _spawn(self, xyz: np.ndarray, n_cameras: np.ndarray, areas: np.ndarray) -> np.ndarray:
         k = len(xyz)
@@ -440,36 +439,21 @@ class Tracks3D:
             self._predicted = np.concatenate([self._predicted, xyz])
             self._gate = np.concatenate([self._gate, np.full(k, self.p.gate_mm)])
         self.area = np.concatenate([self.area, areas])
-        n = T + k
         self._rigidity = None
-        offset = np.full((n, n, 3), np.nan)
-        offset[:T, :T] = self.offset
-        new = slice(T, n)
-        measured = np.concatenate([self.age[:T] == 0, np.ones(k, bool)])
-        offset[new, measured] = xyz[:, None, :] - self.x[None, measured, :]
-        offset[:T][:, new][measured[:T]] = (self.x[:T][measured[:T]][:, None, :]
-                                             - xyz[None, :, :])
-        self.offset = offset
-        for name in ("n_pair", "sum_d", "sum_d2"):
-            grown = np.zeros((n, n))
-            grown[:T, :T] = getattr(self, name)
-            setattr(self, name, grown)
+        self.offset, self.n_pair, self.sum_d, self.sum_d2 = kernels.grow_pairs(
+            self.offset, self.n_pair, self.sum_d, self.sum_d2, self.x, self.age == 0)
         return ids
 
     def _confirm(self) -> list[int]:
         """Confirm tentative tracks with enough evidence; let new tracks continue lost ones;
         give the others columns. Returns the columns created."""
-        ready = (self.evidence >= self.p.birth_evidence) & (self.hits >= BIRTH_FRAMES)
-        self.confirmed |= ready
         # New tracks, and tracks that got an unlabelled column lately (for twice coast_s),
-        # may turn out to continue a lost track: look again every frame while they are young.
-        young = self.frame - self.since <= max(1, round(2 * self.p.coast_s / self.dt))
-        unnamed = self.column < 0
-        if len(self._unnamed):
-            unnamed |= self._unnamed[np.maximum(self.column, 0)]
-        # (From a track's second frame: most one-frame tracks are chance matches.)
-        candidates = np.flatnonzero((self.age == 0) & (self.hits >= 2) & unnamed
-                                    & ((self.column < 0) | young))
+        # may turn out to continue a lost track: look again every frame while they are young
+        # (from a track's second frame: most one-frame tracks are chance matches).
+        candidates = kernels.confirm_tracks(
+            self.evidence, self.hits, self.age, self.column, self.since, self._unnamed,
+            self.confirmed, self.frame, float(self.p.birth_evidence), BIRTH_FRAMES,
+            max(1, round(2 * self.p.coast_s / self.dt)))
         replaced = self._reacquire(candidates) if len(candidates) else []
         # A new track that looks like a lost one waits (unwritten) until that is settled,
         # rather than starting a column it would leave a few frames later.
@@ -510,29 +494,29 @@ class Tracks3D:
             self._streak = {}
             return []
         coasting = np.flatnonzero(self.confirmed & (self.age >= 2) & (self.column >= 0))
-        records = []
+        records: list[_Lost] = []
         lost_rows = np.empty(0, np.int64)
         if self.lost:  # only those some new track could have reached are worth a closer look
             lost = self._lost_arrays()
             gap = np.linalg.norm(lost["position"][:, None, :] - self.x[rows][None], axis=2)
             lost_rows = np.flatnonzero((gap <= lost["reach"][:, None]).any(axis=1))
             records = [self.lost[i] for i in lost_rows.tolist()]
+        near_rows = np.empty(0, np.int64)
+        candidates = None
         if len(coasting) and len(self._predicted) == len(self.id):
-            # Only coasting tracks some new track is near are worth a closer look.
-            # Where it is predicted (held still after hold_s), or where its velocity has
-            # taken it.
-            moved = self.x[coasting] + self.v[coasting] * (self.dt * self.age[coasting])[:, None]
-            gap = np.minimum(
-                np.linalg.norm(self._predicted[coasting][:, None, :] - self.x[rows][None], axis=2),
-                np.linalg.norm(moved[:, None, :] - self.x[rows][None], axis=2))
-            near = gap <= (self._gate[coasting] * self.unit)[:, None]
-            for r, m in zip(coasting[near.any(axis=1)].tolist(), moved[near.any(axis=1)],
-                            strict=True):
-                record = self._record(r)
-                record.predicted = np.stack([self._predicted[r], m])
-                record.gate = float(self._gate[r]) * self.unit
-                records.append(record)
-        if not records:
+            # Only coasting tracks some new track is near are worth a closer look: where
+            # it is predicted (held still after hold_s), or where its velocity has taken it.
+            rigid, mean, spread = self.rigidity()
+            near_rows, *packed = kernels.coasting_candidates(
+                coasting, rows, self.x, self.v, self.age, self._predicted, self._gate,
+                self.area, self.dt, self.unit, rigid, mean, spread, N_PARTNERS)
+            if len(near_rows):
+                candidates = dict(zip(("partners", "distance", "spread", "area", "position",
+                                       "predicted", "gate"), packed, strict=True))
+                candidates["coasting"] = np.ones(len(near_rows), bool)
+        # Records: the lost ones near, then the coasting ones near.
+        columns = [record.column for record in records] + self.column[near_rows].tolist()
+        if not columns:
             self._streak = {}
             return []
         # Partners seen now are where they were measured; missed for a frame or two, where
@@ -543,25 +527,29 @@ class Tracks3D:
             where_now[recent] = self._predicted[recent]
         else:
             recent[:] = False
-        new, old, score = self._continuations(rows, records, lost_rows, where_now, recent)
+        new, old, score = self._continuations(rows, lost_rows, candidates, where_now, recent)
         if len(new) == 0:
             self._streak = {}
             return []
-        r, c = gated_assignment(new, old, score, np.inf, len(rows), len(records))
+        r, c = _matching(new, old, score, np.full(len(rows), np.inf), len(rows),
+                         len(columns))
         # A continuation must hold for reid_frames frames in a row: a marker passing by
         # where a lost one should be fits once, by chance; the lost one keeps fitting.
         streak = {}
         for i, j in zip(r.tolist(), c.tolist(), strict=True):
-            key = (int(self.id[rows[i]]), records[j].column)
+            key = (int(self.id[rows[i]]), columns[j])
             streak[key] = self._streak.get(key, 0) + 1
         self._streak = streak
         keep = [n >= self.p.reid_frames and bool(self.confirmed[rows[i]]) for i, n in (
-            (i, streak[(int(self.id[rows[i]]), records[j].column)])
+            (i, streak[(int(self.id[rows[i]]), columns[j])])
             for i, j in zip(r.tolist(), c.tolist(), strict=True))]
         r, c = r[np.array(keep, bool)], c[np.array(keep, bool)]
+        n_lost = len(records)
+        chosen = [(int(rows[i]),
+                   records[j] if j < n_lost else self._record(int(near_rows[j - n_lost])))
+                  for i, j in zip(r.tolist(), c.tolist(), strict=True)]
         replaced = []
-        for i, j in zip(r.tolist(), c.tolist(), strict=True):
-            row, record = int(rows[i]), records[j]
+        for row, record in chosen:
             old = self._owner[record.column]
             if old >= 0:
                 replaced.append(old)
@@ -569,7 +557,7 @@ class Tracks3D:
             self._restore_pairs(row, record)
             # Records that name the old track as a partner now mean the new one.
             self._alias[record.track] = int(self.id[row])
-        taken = {records[j].column for j in c.tolist()}
+        taken = {columns[j] for j in c.tolist()}
         if taken:
             self.lost = [lost for lost in self.lost if lost.column not in taken]
             self._packed = None
@@ -586,29 +574,30 @@ class Tracks3D:
                            + self.p.gate_mm) * self.unit
         return packed
 
-    def _continuations(self, rows: np.ndarray, records: list[_Lost], lost_rows: np.ndarray,
-                       where_now: np.ndarray, recent: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The lost records ``lost_rows`` of :attr:`lost` (the first of ``records``) and the
-        coasting ones after them, for :func:`~.tracks3d_kernels.continuation_pairs`: its
-        answer (indices into ``rows`` and ``records``, scores)."""
-        C = self.area.shape[1]
-        coasting = _pack(records[len(lost_rows):], C, N_PARTNERS)
+    def _continuations(self, rows: np.ndarray, lost_rows: np.ndarray,
+                       coasting: dict[str, np.ndarray] | None, where_now: np.ndarray,
+                       recent: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lost records ``lost_rows`` of :attr:`lost` and the coasting tracks after them
+        (packed as :func:`_pack` does, with partner rows rather than ids, or None), for
+        :func:`~.tracks3d_kernels.continuation_pairs`: its answer (indices into ``rows``
+        and the records, scores)."""
+        parts = []
         if len(lost_rows):
             lost = self._lost_arrays()
-            packed = {k: np.concatenate([lost[k][lost_rows], v]) for k, v in coasting.items()}
-        else:
-            packed = coasting
-        L = len(records)
-        reach = packed["gate"].copy()
-        if len(lost_rows):
-            reach[:len(lost_rows)] = self._lost_arrays()["reach"][lost_rows]
-        partners = self._rows(packed["partners"].ravel()).reshape(L, N_PARTNERS)
+            part = {k: lost[k][lost_rows] for k in _PACKED}
+            part["partners"] = self._rows(part["partners"].ravel()).reshape(
+                len(lost_rows), N_PARTNERS)
+            part["reach"] = lost["reach"][lost_rows]
+            parts.append(part)
+        if coasting is not None:
+            parts.append(dict(coasting, reach=coasting["gate"]))
+        packed = parts[0] if len(parts) == 1 else {
+            k: np.concatenate([parts[0][k], parts[1][k]]) for k in _PACKED}
         usable = ((self.age == 0) | recent) & self.confirmed
         return kernels.continuation_pairs(
             np.ascontiguousarray(self.x[rows]), np.ascontiguousarray(self.area[rows]),
-            self.seen_by[rows], partners, packed["distance"], packed["spread"],
-            packed["area"], packed["position"], reach, packed["predicted"],
+            self.seen_by[rows], packed["partners"], packed["distance"], packed["spread"],
+            packed["area"], packed["position"], packed["reach"], packed["predicted"],
             packed["coasting"], where_now, usable, self.p.merge_ratio,
             self.p.rigid_tolerance_mm * self.unit)
 
@@ -649,6 +638,18 @@ class Tracks3D:
         ok = frame.column >= 0
         out[frame.column[ok]] = np.flatnonzero(ok)
         return out
+
+
+def _matching(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, miss: np.ndarray,
+              n_rows: int, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~openmocap.tracking.assignment.gated_assignment` of int64 ``rows``, ``cols``
+    and float ``cost``, ``miss`` (n_rows,), answered directly when no pair is contested
+    (most frames: each pair left is its row's and its column's only)."""
+    kind = kernels.split_contested(rows, cols, cost, miss, n_rows, n_cols)
+    if (kind == 2).any():
+        return gated_assignment(rows, cols, cost, miss, n_rows, n_cols)
+    alone = kind == 1
+    return rows[alone].astype(np.intp), cols[alone].astype(np.intp)
 
 
 def _evidence(n_cameras: np.ndarray) -> np.ndarray:

@@ -536,3 +536,255 @@ def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
             out_s[n] = score / max(n_partners, 1)
             n += 1
     return out_i[:n], out_j[:n], out_s[:n]
+
+
+@_kernel
+def predict_tracks(x: np.ndarray, v: np.ndarray, age: np.ndarray, confirmed: np.ndarray,
+                   offset: np.ndarray, rigid: np.ndarray, mean: np.ndarray, spread: np.ndarray,
+                   dt: float, hold: int, gate_mm: float, coast_rate: float, max_gate: float,
+                   tolerance: float, n_partners: int) -> tuple[np.ndarray, np.ndarray]:
+    """((T, 3) predicted positions, units; (T,) gates, mm) for the coming frame (see
+    :meth:`Tracks3D.predict`): each track moves on with its velocity for at most ``hold``
+    frames, its gate ``gate_mm`` widening by ``coast_rate`` mm a frame coasted (at most
+    ``max_gate``); a coasting track its partners can place (:func:`partner_prediction`)
+    is put there, in the gate of a fresh one."""
+    T = x.shape[0]
+    predicted = np.empty((T, 3))
+    gate = np.empty(T)
+    n_coasting = 0
+    for i in range(T):
+        a = age[i] + 1
+        step = dt * min(a, hold)
+        for d in range(3):
+            predicted[i, d] = x[i, d] + v[i, d] * step
+        gate[i] = gate_mm + coast_rate * (a - 1)
+        if a > 1:
+            n_coasting += 1
+    if n_coasting:
+        rows = np.empty(n_coasting, np.int64)
+        m = 0
+        for i in range(T):
+            if age[i] > 0:
+                rows[m] = i
+                m += 1
+        by_partners = partner_prediction(rows, predicted, age + 1, confirmed, offset, rigid,
+                                         mean, spread, tolerance, n_partners)
+        for q in range(n_coasting):
+            if (np.isfinite(by_partners[q, 0]) and np.isfinite(by_partners[q, 1])
+                    and np.isfinite(by_partners[q, 2])):
+                predicted[rows[q]] = by_partners[q]
+                gate[rows[q]] = gate_mm
+    for i in range(T):
+        gate[i] = min(gate[i], max_gate)
+    return predicted, gate
+
+
+@_kernel
+def grow_pairs(offset: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray,
+               x: np.ndarray, measured: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The (T, T, 3) offsets and (T, T) pair sums grown to the ``n`` tracks of ``x`` (n, 3)
+    (the new ones last): offsets between a new track and every track ``measured`` (n,) in
+    the last frame, NaN for the others; the new tracks' sums zero."""
+    T, n = offset.shape[0], x.shape[0]
+    grown = np.full((n, n, 3), np.nan)
+    grown_n = np.zeros((n, n))
+    grown_d = np.zeros((n, n))
+    grown_d2 = np.zeros((n, n))
+    for i in range(T):
+        for j in range(T):
+            for d in range(3):
+                grown[i, j, d] = offset[i, j, d]
+            grown_n[i, j] = n_pair[i, j]
+            grown_d[i, j] = sum_d[i, j]
+            grown_d2[i, j] = sum_d2[i, j]
+    for i in range(T, n):
+        for j in range(n):
+            if measured[j]:
+                for d in range(3):
+                    grown[i, j, d] = x[i, d] - x[j, d]
+    for i in range(T):
+        if measured[i]:
+            for j in range(T, n):
+                for d in range(3):
+                    grown[i, j, d] = x[i, d] - x[j, d]
+    return grown, grown_n, grown_d, grown_d2
+
+
+@_kernel
+def keep_pairs(rows: np.ndarray, offset: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray,
+               sum_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The (T, T, 3) offsets and (T, T) pair sums of the tracks ``rows`` (m,) only."""
+    m = len(rows)
+    kept = np.empty((m, m, 3))
+    kept_n = np.empty((m, m))
+    kept_d = np.empty((m, m))
+    kept_d2 = np.empty((m, m))
+    for a in range(m):
+        i = rows[a]
+        for b in range(m):
+            j = rows[b]
+            for d in range(3):
+                kept[a, b, d] = offset[i, j, d]
+            kept_n[a, b] = n_pair[i, j]
+            kept_d[a, b] = sum_d[i, j]
+            kept_d2[a, b] = sum_d2[i, j]
+    return kept, kept_n, kept_d, kept_d2
+
+
+@_kernel
+def track_rows(ids: np.ndarray, track_ids: np.ndarray) -> np.ndarray:
+    """(k,) the row of each of ``track_ids`` (k,) in ``ids`` (T,) (unique, ascending), -1
+    where none; all -2 when ``ids`` are not ascending."""
+    T = len(ids)
+    out = np.full(len(track_ids), -1, np.int64)
+    for i in range(1, T):
+        if ids[i] <= ids[i - 1]:
+            out[:] = -2
+            return out
+    for i in range(len(track_ids)):
+        lo, hi = 0, T  # binary search: the first row whose id is not below this one
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if ids[mid] < track_ids[i]:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < T and ids[lo] == track_ids[i]:
+            out[i] = lo
+    return out
+
+
+@_kernel
+def coasting_candidates(coasting: np.ndarray, rows: np.ndarray, x: np.ndarray, v: np.ndarray,
+                        age: np.ndarray, predicted: np.ndarray, gate: np.ndarray,
+                        area: np.ndarray, dt: float, unit: float, rigid: np.ndarray,
+                        mean: np.ndarray, spread: np.ndarray, n_partners: int
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                   np.ndarray, np.ndarray, np.ndarray]:
+    """The coasting tracks ``coasting`` (L,) some new track ``rows`` lies near (see
+    :meth:`Tracks3D._reacquire`), within their ``gate`` (mm, times ``unit``) of where
+    they are ``predicted`` or where their velocity has taken them, as
+    :func:`~.tracks3d._pack` packs records (partner rows, not ids): ((n,) rows,
+    (n, P) their ``n_partners`` steadiest rigid partners (-1 pads), mean distances and
+    spreads (0 pads), (n, C) usual ``area``, (n, 3) position, (n, 2, 3) the two
+    predictions, (n,) gate in units)."""
+    L, R, T = len(coasting), len(rows), x.shape[0]
+    near = np.zeros(L, np.bool_)
+    moved = np.empty((L, 3))
+    n = 0
+    for a in range(L):
+        r = coasting[a]
+        step = dt * age[r]
+        for d in range(3):
+            moved[a, d] = x[r, d] + v[r, d] * step
+        g = gate[r] * unit
+        for b in range(R):
+            i = rows[b]
+            d1 = np.sqrt((predicted[r, 0] - x[i, 0]) ** 2 + (predicted[r, 1] - x[i, 1]) ** 2
+                         + (predicted[r, 2] - x[i, 2]) ** 2)
+            d2 = np.sqrt((moved[a, 0] - x[i, 0]) ** 2 + (moved[a, 1] - x[i, 1]) ** 2
+                         + (moved[a, 2] - x[i, 2]) ** 2)
+            if not (np.isnan(d1) or np.isnan(d2)) and min(d1, d2) <= g:
+                near[a] = True
+                n += 1
+                break
+    out_rows = np.empty(n, np.int64)
+    partners = np.full((n, n_partners), -1, np.int64)
+    distance = np.zeros((n, n_partners))
+    spreads = np.zeros((n, n_partners))
+    out_area = np.empty((n, area.shape[1]))
+    position = np.empty((n, 3))
+    two = np.empty((n, 2, 3))
+    out_gate = np.empty(n)
+    m = 0
+    for a in range(L):
+        if not near[a]:
+            continue
+        r = coasting[a]
+        out_rows[m] = r
+        k = 0  # the steadiest, in order (ties by row), by insertion into a short sorted list
+        for j in range(T):
+            if not rigid[r, j]:
+                continue
+            if k == n_partners and spread[r, j] >= spread[r, partners[m, k - 1]]:
+                continue
+            q = min(k, n_partners - 1)
+            while q > 0 and spread[r, partners[m, q - 1]] > spread[r, j]:
+                partners[m, q] = partners[m, q - 1]
+                q -= 1
+            partners[m, q] = j
+            k = min(k + 1, n_partners)
+        for q in range(k):
+            distance[m, q] = mean[r, partners[m, q]]
+            spreads[m, q] = spread[r, partners[m, q]]
+        for c in range(area.shape[1]):
+            out_area[m, c] = area[r, c]
+        for d in range(3):
+            position[m, d] = x[r, d]
+            two[m, 0, d] = predicted[r, d]
+            two[m, 1, d] = moved[a, d]
+        out_gate[m] = gate[r] * unit
+        m += 1
+    return out_rows, partners, distance, spreads, out_area, position, two, out_gate
+
+
+@_kernel
+def confirm_tracks(evidence: np.ndarray, hits: np.ndarray, age: np.ndarray,
+                   column: np.ndarray, since: np.ndarray, unnamed: np.ndarray,
+                   confirmed: np.ndarray, frame: int, birth_evidence: float, birth_frames: int,
+                   young_frames: int) -> np.ndarray:
+    """Confirm (in ``confirmed``) the tracks with ``birth_evidence`` and ``birth_frames``
+    hits; return the rows that may continue a lost track (see :meth:`Tracks3D._confirm`):
+    seen now, on their second frame or later, with no column or an ``unnamed`` one (per
+    column) given at most ``young_frames`` frames ago."""
+    T = len(evidence)
+    out = np.empty(T, np.int64)
+    n = 0
+    for i in range(T):
+        if evidence[i] >= birth_evidence and hits[i] >= birth_frames:
+            confirmed[i] = True
+        if age[i] != 0 or hits[i] < 2:
+            continue
+        if column[i] < 0:
+            out[n] = i
+            n += 1
+        elif len(unnamed) and unnamed[column[i]] and frame - since[i] <= young_frames:
+            out[n] = i
+            n += 1
+    return out[:n]
+
+
+@_kernel
+def point_columns(rows_of: np.ndarray, column: np.ndarray, confirmed: np.ndarray
+                  ) -> np.ndarray:
+    """(k,) the output column of each point's track ``rows_of`` (k,) (-1: none), -1 where
+    there is none or it is tentative."""
+    out = np.full(len(rows_of), -1, np.int64)
+    for i in range(len(rows_of)):
+        r = rows_of[i]
+        if r >= 0 and confirmed[r]:
+            out[i] = column[r]
+    return out
+
+
+@_kernel
+def scatter_columns(column: np.ndarray, xyz: np.ndarray, residual: np.ndarray,
+                    pois: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frame's points (``xyz`` (k, 3), ``residual`` (k,), ``pois`` (k, C)) in their output
+    ``column`` (k,) (-1: none) of ``n``: ((n, 3) positions, (n,) residuals, NaN where no
+    point; (n, C) which cameras each used)."""
+    C = pois.shape[1]
+    out_xyz = np.full((n, 3), np.nan)
+    out_residual = np.full(n, np.nan)
+    cameras = np.zeros((n, C), np.bool_)
+    for k in range(len(column)):
+        c = column[k]
+        if c < 0:
+            continue
+        for d in range(3):
+            out_xyz[c, d] = xyz[k, d]
+        out_residual[c] = residual[k]
+        for j in range(C):
+            cameras[c, j] = pois[k, j] >= 0
+    return out_xyz, out_residual, cameras
