@@ -91,8 +91,9 @@ def resident_mb() -> float:
 
 
 def memory_growth(take_path: Path, decoded: list[DecodedCamera], out: Path, mode: str,
-                  n_frames: int) -> dict[int, float]:
-    """Resident MB every 1,000 frames while processing an ``n_frames`` ping-pong take."""
+                  n_frames: int) -> dict[int, tuple[float, int]]:
+    """(resident MB, output columns) every 1,000 frames while processing an ``n_frames``
+    ping-pong take."""
     take = open_take(take_path)
     calibration = load_calibration(take.calibration_path)
     settings = Settings()
@@ -100,11 +101,11 @@ def memory_growth(take_path: Path, decoded: list[DecodedCamera], out: Path, mode
     cameras = [PingPongCamera(d, n_frames) for d in decoded]
     core = Core(cameras, calibration, read_labels(take.labels_path), settings)
     writer = TRCWriter(out, core.names, take.rate, calibration.units)
-    samples: dict[int, float] = {}
+    samples: dict[int, tuple[float, int]] = {}
 
     def sample(i: int, markers, views) -> None:
         if (i + 1) % 1000 == 0:
-            samples[i + 1] = resident_mb()
+            samples[i + 1] = (resident_mb(), len(markers.names))
 
     core.run([writer], on_frame=sample)
     return samples
@@ -175,10 +176,12 @@ def main() -> None:
               + " (reconstruct and write are per rig frame / cameras)")
         samples = memory_growth(take_path, decoded, out, args.mode, args.long_frames)
         first, last = min(samples), max(samples)
+        (mb0, n0), (mb1, n1) = samples[first], samples[last]
         print(f"resident memory over a {args.long_frames}-frame take (the frames played back and "
-              f"forth): {samples[first]:.0f} MB at frame {first}, {samples[last]:.0f} MB at frame "
-              f"{last} ({(samples[last] - samples[first]) / (last - first) * 1000:+.1f} MB per "
-              "1000 frames)")
+              f"forth): {mb0:.0f} MB at frame {first}, {mb1:.0f} MB at frame {last} "
+              f"({(mb1 - mb0) / (last - first) * 1000:+.1f} MB per 1000 frames); output columns "
+              f"{n0} -> {n1} (where the motion turns back, every marker is lost at once and, "
+              "in the tracks mode, comes back as a new column)")
         del decoded
 
         short, long_ = max(summary.frames // 4, 25), summary.frames
