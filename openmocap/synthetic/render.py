@@ -330,22 +330,8 @@ def render_markers(
     -------
     (height, width) uint8
     """
-    w, h = size
-    n = w * h
-    bank = _noise_bank(n, float(style.background), float(style.noise_sigma))
-    start = int(rng.integers(0, len(bank) - n + 1))
-    out = bank[start : start + n].copy()
-    if clutter is not None:
-        if clutter.size != (w, h):
-            raise ValueError(f"clutter is for size {clutter.size}, the image is {(w, h)}")
-        out[clutter.index] = np.clip(out[clutter.index] + clutter.value, 0, 255).astype(np.uint8)
-    index, value = marker_light(size, xy, radius, style)
-    if len(index):
-        total = np.bincount(index, weights=value, minlength=n)
-        out[index] = np.clip(np.rint(out[index] + total[index]), 0, 255).astype(np.uint8)
-    if clutter is not None and len(clutter.hot):
-        out[clutter.hot] = 255
-    return out.reshape(h, w)
+    index, value = pixel_light(size, xy, radius, style)
+    return render_light(size, index, value, rng, style, clutter)
 
 
 def pixel_light(
