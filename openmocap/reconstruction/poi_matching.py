@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from openmocap.reconstruction.triangulation import undistort_pixel
+from openmocap.tracking.threshold import union_find_root
 
 _kernel = njit(cache=True, nogil=True, error_model="numpy")
 
@@ -407,17 +408,9 @@ def _hungarian(cost):
 
 
 @_kernel
-def _root(parent, i):
-    while parent[i] != i:
-        parent[i] = parent[parent[i]]
-        i = parent[i]
-    return i
-
-
-@_kernel
 def _union(parent, i, j):
     """Join the sets of i and j, the smaller root staying the root."""
-    a, b = _root(parent, i), _root(parent, j)
+    a, b = union_find_root(parent, i), union_find_root(parent, j)
     if a < b:
         parent[b] = a
     elif b < a:
@@ -469,7 +462,7 @@ def _assign(candidates, k, miss, n_rows, n_cols):
             _union(parent, rows[e], n_rows + cols[e])
     root = np.empty(contested, np.int64)
     for i in range(contested):
-        root[i] = _root(parent, rows[edges[i]])
+        root[i] = union_find_root(parent, rows[edges[i]])
     keys = np.empty(contested)
     for i in range(contested):
         keys[i] = root[i]
@@ -776,7 +769,7 @@ def _group_sets(edges, n_pois, C, merge):
     root = np.empty(m, np.int64)
     size = np.zeros(m, np.int64)
     for e in range(m):
-        root[e] = _root(parent, e)
+        root[e] = union_find_root(parent, e)
         size[root[e]] += 1
     n_sets = 0
     slot = np.full(m, -1, np.int64)

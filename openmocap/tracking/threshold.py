@@ -193,7 +193,9 @@ def _scan_rows(image, level, runs, n, first):
 
 
 @_kernel
-def _root(parent, i):
+def union_find_root(parent, i):
+    """The root of ``i`` in the union-find forest ``parent`` (compressing the path as it goes);
+    for kernels."""
     while parent[i] != i:
         parent[i] = parent[parent[i]]
         i = parent[i]
@@ -216,8 +218,8 @@ def _label(start, end, stride):
         high = end[b] - stride
         k = above
         while k < b and start[k] <= high:
-            i = _root(parent, k)
-            j = _root(parent, b)
+            i = union_find_root(parent, k)
+            j = union_find_root(parent, b)
             if i < j:
                 parent[j] = i
             elif j < i:
