@@ -351,7 +351,7 @@ def pixel_light(
     if len(index) == 0:
         return index, value
     unique, inverse = np.unique(index, return_inverse=True)
-    total = np.bincount(inverse, weights=value)  # summed in the order render_markers sums
+    total = np.bincount(inverse, weights=value)  # each pixel's light, summed in index order
     keep = total >= 0.5
     return unique[keep], total[keep]
 
