@@ -339,7 +339,7 @@ class Tracks3D:
             max(1, round(self.p.hold_s / self.dt)), WEAK_REFIND, extra)
         log_s = 6.0 * np.log(gate / 3.0)
         miss = 9.0 + log_s + extra + 1e-9
-        return _matching(t, k, cost, miss, len(self.id), len(xyz))
+        return gated_assignment(t, k, cost, miss, len(self.id), len(xyz))
 
     def rigidity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((T, T) bool rigid partners, (T, T) mean distance, (T, T) its spread), units."""
@@ -531,7 +531,7 @@ class Tracks3D:
         if len(new) == 0:
             self._streak = {}
             return []
-        r, c = _matching(new, old, score, np.full(len(rows), np.inf), len(rows),
+        r, c = gated_assignment(new, old, score, np.full(len(rows), np.inf), len(rows),
                          len(columns))
         # A continuation must hold for reid_frames frames in a row: a marker passing by
         # where a lost one should be fits once, by chance; the lost one keeps fitting.
@@ -646,18 +646,6 @@ class Tracks3D:
         ok = frame.column >= 0
         out[frame.column[ok]] = np.flatnonzero(ok)
         return out
-
-
-def _matching(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, miss: np.ndarray,
-              n_rows: int, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~openmocap.tracking.assignment.gated_assignment` of int64 ``rows``, ``cols``
-    and float ``cost``, ``miss`` (n_rows,), answered directly when no pair is contested
-    (most frames: each pair left is its row's and its column's only)."""
-    kind = kernels.split_contested(rows, cols, cost, miss, n_rows, n_cols)
-    if (kind == 2).any():
-        return gated_assignment(rows, cols, cost, miss, n_rows, n_cols)
-    alone = kind == 1
-    return rows[alone].astype(np.intp), cols[alone].astype(np.intp)
 
 
 def _evidence(n_cameras: np.ndarray) -> np.ndarray:

@@ -211,25 +211,6 @@ def update_tracks(rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray, area
 
 
 @_kernel
-def split_contested(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, miss: np.ndarray,
-                    n_rows: int, n_cols: int) -> np.ndarray:
-    """(k,) int8 per candidate pair: 0 when it costs no less than its row's ``miss``
-    (dropped), 1 when its row and column have no other pair left, 2 when contested."""
-    per_row = np.zeros(n_rows, np.int64)
-    per_col = np.zeros(n_cols, np.int64)
-    kind = np.zeros(len(rows), np.int8)
-    for p in range(len(rows)):
-        if cost[p] < miss[rows[p]]:
-            kind[p] = 2
-            per_row[rows[p]] += 1
-            per_col[cols[p]] += 1
-    for p in range(len(rows)):
-        if kind[p] and per_row[rows[p]] == 1 and per_col[cols[p]] == 1:
-            kind[p] = 1
-    return kind
-
-
-@_kernel
 def _symmetric_eigen(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues (3,), largest first, and eigenvectors (3, 3) (columns) of a symmetric
     3 x 3 matrix, by Jacobi rotations (no LAPACK: quick to compile)."""
