@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from openmocap.reconstruction.triangulation import undistort_pixel
+from openmocap.reconstruction.triangulation import project_pixel, undistort_pixel
 from openmocap.tracking.threshold import union_find_root
 
 _kernel = njit(cache=True, nogil=True, error_model="numpy")
@@ -42,22 +42,6 @@ _UNDISTORT_TOLERANCE_PX = 1e-6
 
 
 # --- camera model -------------------------------------------------------------------------
-
-
-@_kernel
-def _project(R, t, K, dist, c, X):
-    """World point X (3,) -> distorted pixel (u, v) in camera c (also behind it)."""
-    x0 = R[c, 0, 0] * X[0] + R[c, 0, 1] * X[1] + R[c, 0, 2] * X[2] + t[c, 0]
-    x1 = R[c, 1, 0] * X[0] + R[c, 1, 1] * X[1] + R[c, 1, 2] * X[2] + t[c, 1]
-    x2 = R[c, 2, 0] * X[0] + R[c, 2, 1] * X[1] + R[c, 2, 2] * X[2] + t[c, 2]
-    x, y = x0 / x2, x1 / x2
-    k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xy2 = 2 * x * y
-    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
-    return K[c, 0, 0] * xd + K[c, 0, 1] * yd + K[c, 0, 2], K[c, 1, 1] * yd + K[c, 1, 2]
 
 
 @_kernel
@@ -239,7 +223,7 @@ def _accept(rig, xy, normal, par, sel, X, err):
                 e = -1.0
             else:
                 count += 1
-                u, v = _project(R, t, K, dist, c, X)
+                u, v = project_pixel(R, t, K, dist, c, X)
                 err[c] = np.hypot(u - xy[g, 0], v - xy[g, 1])
                 e = err[c] if np.isfinite(err[c]) else -1.0
             if e > largest:
@@ -547,7 +531,7 @@ def _from_priors(rig, xy, normal, area, offset, used, par, priors, gate_mm, usua
         i = seeds[ti]
         X = priors[i]
         for c in range(C):
-            u, v = _project(R, t, K, dist, c, X)
+            u, v = project_pixel(R, t, K, dist, c, X)
             depth = R[c, 2, 0] * X[0] + R[c, 2, 1] * X[1] + R[c, 2, 2] * X[2] + t[c, 2]
             gate = gate_mm[i] / par[MM_PER_UNIT] * K[c, 0, 0] / (depth if depth > 0 else np.inf)
             gate = max(gate, limit)
@@ -593,7 +577,7 @@ def _add_cameras(rig, xy, normal, offset, used, par, points):
         for c in range(C):
             if sets[p, c] >= 0:
                 continue
-            u, v = _project(R, t, K, dist, c, xyz[p])
+            u, v = project_pixel(R, t, K, dist, c, xyz[p])
             lo, hi = _span(sx, start, c, u, limit)
             for q in range(lo, hi):
                 g = order[q]
@@ -834,7 +818,7 @@ def _resolve(rig, xy, normal, par, points, n_pois):
         for c in range(C):
             g = sets[p, c]
             if g >= 0 and count[g] > 1:
-                u, v = _project(R, t, K, dist, c, xyz[p])
+                u, v = project_pixel(R, t, K, dist, c, xyz[p])
                 err[p, c] = np.hypot(u - xy[g, 0], v - xy[g, 1])
                 if np.isnan(err[p, c]) or np.isnan(best[g]):
                     best[g] = np.nan
@@ -1057,7 +1041,7 @@ def _drop_merged(rig, xy, normal, area, radius, par, points):
         proj = np.empty((C, k, 2))
         for c in range(C):
             for p in range(k):
-                proj[c, p, 0], proj[c, p, 1] = _project(R, t, K, dist, c, xyz[p])
+                proj[c, p, 0], proj[c, p, 1] = project_pixel(R, t, K, dist, c, xyz[p])
         X = np.empty(3)
         sel = np.empty(C, np.int64)
         for c in range(C):
@@ -1097,7 +1081,7 @@ def _drop_merged(rig, xy, normal, area, radius, par, points):
                     sel[i] = sets[p, i]
                 sel[c] = -1
                 _triangulate(normal, P, centre, scale, sel, X)
-                u, v = _project(R, t, K, dist, c, X)
+                u, v = project_pixel(R, t, K, dist, c, X)
                 if not np.hypot(u - xy[g, 0], v - xy[g, 1]) <= par[MERGED_PX]:
                     trial[p, c] = -1
                     changed[p] = True

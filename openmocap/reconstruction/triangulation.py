@@ -431,11 +431,12 @@ def _triangulate_points(points, P, min_cameras, scale, centre, out):
 
 
 @_kernel
-def _project_one(R, t, K, dist, c, X, Y, Z):
-    """World point (X, Y, Z) -> distorted pixel (u, v) in camera ``c``."""
-    cx = R[c, 0, 0] * X + R[c, 0, 1] * Y + R[c, 0, 2] * Z + t[c, 0]
-    cy = R[c, 1, 0] * X + R[c, 1, 1] * Y + R[c, 1, 2] * Z + t[c, 1]
-    cz = R[c, 2, 0] * X + R[c, 2, 1] * Y + R[c, 2, 2] * Z + t[c, 2]
+def project_pixel(R, t, K, dist, c, X):
+    """World point ``X`` (3,) -> distorted pixel (u, v) in camera ``c`` (also behind it);
+    for kernels, see :func:`project_points`."""
+    cx = R[c, 0, 0] * X[0] + R[c, 0, 1] * X[1] + R[c, 0, 2] * X[2] + t[c, 0]
+    cy = R[c, 1, 0] * X[0] + R[c, 1, 1] * X[1] + R[c, 1, 2] * X[2] + t[c, 1]
+    cz = R[c, 2, 0] * X[0] + R[c, 2, 1] * X[1] + R[c, 2, 2] * X[2] + t[c, 2]
     x, y = cx / cz, cy / cz
     k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
     r2 = x * x + y * y
@@ -450,9 +451,7 @@ def _project(R, t, K, dist, xyz, out):
     """:func:`project_points` into ``out`` (C, N, 2)."""
     for c in range(R.shape[0]):
         for n in range(xyz.shape[0]):
-            out[c, n, 0], out[c, n, 1] = _project_one(
-                R, t, K, dist, c, xyz[n, 0], xyz[n, 1], xyz[n, 2]
-            )
+            out[c, n, 0], out[c, n, 1] = project_pixel(R, t, K, dist, c, xyz[n])
 
 
 @_kernel
@@ -462,7 +461,7 @@ def _rms(R, t, K, dist, pixels, n, use, xyz):
     count = 0
     for c in range(pixels.shape[0]):
         if use[c]:
-            u, v = _project_one(R, t, K, dist, c, xyz[0], xyz[1], xyz[2])
+            u, v = project_pixel(R, t, K, dist, c, xyz)
             total += (u - pixels[c, n, 0]) ** 2 + (v - pixels[c, n, 1]) ** 2
             count += 1
     return np.sqrt(total / count) if count else np.nan

@@ -208,8 +208,9 @@ class Feedback3D:
             if len(want) == 0:
                 continue
             allowed = self.tracking[c].accepts(want, view.pois.area[free[c]])
-            take, where = _nearest(
-                projected[c, want], view.pois.xy[free[c]], self.radius, allowed
+            take, where = gated_pairs(
+                projected[c, want], view.pois.xy[free[c]], self.radius, squared=False,
+                allowed=allowed,
             )
             if len(take):
                 self._give(c, tracked, want[take], view.pois.xy[free[c][where]])
@@ -356,11 +357,3 @@ def _free_unambiguous(pois_xy, taken_xy, projections, radius):
             out[k] = j
             k += 1
     return out[:k]
-
-
-def _nearest(
-    targets: np.ndarray, points: np.ndarray, radius: float, allowed: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Gated one-to-one pairing: (target rows, point rows) within ``radius``
-    (and ``allowed``, a ``(targets, points)`` mask), as many as possible, nearest first."""
-    return gated_pairs(targets, points, radius, squared=False, allowed=allowed)
