@@ -195,26 +195,31 @@ class _Compat:
 
 
 def _compatibility(d, s, D, sigma_mm: float, cutoff_mm: float) -> _Compat:
-    n, K = len(d), len(D)
+    n = len(d)
     ti, tj = np.nonzero((d < cutoff_mm) & ~np.eye(n, dtype=bool))
+    tol = sigma_mm + s[ti, tj]
+    pair, ta, tb, Dk = _template_pairs_within(D, cutoff_mm, d[ti, tj] - 3 * tol,
+                                              d[ti, tj] + 3 * tol)
+    gap = d[ti[pair], tj[pair]] - Dk
+    weight = 1.0 / (1.0 + s[ti, tj] / sigma_mm)  # steady pairs say more
+    value = weight[pair] * np.exp(-0.5 * (gap / tol[pair]) ** 2)
+    return _Compat(ti[pair], ta, tj[pair], tb, value)
+
+
+def _template_pairs_within(D, cutoff_mm: float, lower: np.ndarray, upper: np.ndarray):
+    """For track pairs with template-distance windows ``[lower, upper]`` (p,), every template
+    pair (a, b), a != b, closer than ``cutoff_mm`` whose distance ``D_ab`` lies inside:
+    (track-pair index, a, b, D_ab), each (q,)."""
+    K = len(D)
     ta, tb = np.nonzero((D < cutoff_mm) & ~np.eye(K, dtype=bool))
-    if len(ti) == 0 or len(ta) == 0:
-        e = np.empty(0, np.int64)
-        return _Compat(e, e, e, e, np.empty(0))
     order = np.argsort(D[ta, tb])
     ta, tb = ta[order], tb[order]
     Ds = D[ta, tb]
-    tol = sigma_mm + s[ti, tj]
-    lo = np.searchsorted(Ds, d[ti, tj] - 3 * tol)
-    hi = np.searchsorted(Ds, d[ti, tj] + 3 * tol)
-    count = hi - lo
-    pair = np.repeat(np.arange(len(ti)), count)
-    offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    k = lo[pair] + offset
-    gap = d[ti[pair], tj[pair]] - Ds[k]
-    weight = 1.0 / (1.0 + s[ti, tj] / sigma_mm)  # steady pairs say more
-    value = weight[pair] * np.exp(-0.5 * (gap / tol[pair]) ** 2)
-    return _Compat(ti[pair], ta[k], tj[pair], tb[k], value)
+    lo = np.searchsorted(Ds, lower)
+    count = np.searchsorted(Ds, upper) - lo
+    pair = np.repeat(np.arange(len(lower)), count)
+    k = lo[pair] + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    return pair, ta[k], tb[k], Ds[k]
 
 
 def _graduated(c: _Compat, n: int, K: int, fixed: dict[int, int] | None,
@@ -381,26 +386,15 @@ def _ranges(xyz: np.ndarray, seen: np.ndarray, step: int = 1):
 
 def _range_compatibility(low, high, spread, together, D, sigma_mm, cutoff_mm) -> _Compat:
     """Sparse compatibilities: template distance ``D_ab`` against each pair's range."""
-    n, K = len(low), len(D)
+    n = len(low)
     ti, tj = np.nonzero((together > 0) & (low < cutoff_mm) & ~np.eye(n, dtype=bool))
-    ta, tb = np.nonzero((D < cutoff_mm) & ~np.eye(K, dtype=bool))
-    if len(ti) == 0 or len(ta) == 0:
-        e = np.empty(0, np.int64)
-        return _Compat(e, e, e, e, np.empty(0))
-    order = np.argsort(D[ta, tb])
-    ta, tb = ta[order], tb[order]
-    Ds = D[ta, tb]
-    lo = np.searchsorted(Ds, low[ti, tj] - 3 * sigma_mm)
-    hi = np.searchsorted(Ds, high[ti, tj] + 3 * sigma_mm)
-    number = hi - lo
-    pair = np.repeat(np.arange(len(ti)), number)
-    offset = np.arange(number.sum()) - np.repeat(np.cumsum(number) - number, number)
-    k = lo[pair] + offset
-    gap = np.maximum(0.0, np.maximum(low[ti, tj][pair] - Ds[k], Ds[k] - high[ti, tj][pair]))
+    pair, ta, tb, Dk = _template_pairs_within(D, cutoff_mm, low[ti, tj] - 3 * sigma_mm,
+                                              high[ti, tj] + 3 * sigma_mm)
+    gap = np.maximum(0.0, np.maximum(low[ti, tj][pair] - Dk, Dk - high[ti, tj][pair]))
     width = high[ti, tj] - low[ti, tj]
     weight = 1.0 / (1.0 + width / sigma_mm)  # a narrow range (a rigid pair) says more
     value = weight[pair] * np.exp(-0.5 * (gap / sigma_mm) ** 2)
-    return _Compat(ti[pair], ta[k], tj[pair], tb[k], value)
+    return _Compat(ti[pair], ta, tj[pair], tb, value)
 
 
 def _name_the_rest(names, support, allowed, seen, low, high, spread, together, D,
