@@ -48,12 +48,7 @@ from openmocap.tracking.threshold import ThresholdDetector
 
 
 def detect(scene: Scene) -> list[list[np.ndarray]]:
-    detector = ThresholdDetector()
-    pois = []
-    for k in range(len(scene.calibration)):
-        rng = np.random.default_rng([scene.seed, k, 1])
-        pois.append([detector.detect(scene.render(k, f, rng)).xy for f in range(scene.n_frames)])
-    return pois
+    return scene.detect(ThresholdDetector())
 
 
 def length_spread(calibration: Calibration, pixels: np.ndarray, rescale: bool) -> tuple[float,

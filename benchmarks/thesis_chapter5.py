@@ -546,11 +546,7 @@ def structure(sizes: Sizes, workdir: Path, seed: int = 54) -> StructureResult:
     volume = (centre - WAND_VOLUME_HALF, centre + WAND_VOLUME_HALF)
     wand = wand_scene(Calibration(rig3), sizes.wand_seconds, STRUCTURE_RATE, seed=seed,
                       volume=volume, style=V100_STYLE, clutter=False)
-    detector = ThresholdDetector(Settings().detection)
-    pois = []
-    for k in range(len(rig3)):
-        rng = np.random.default_rng([seed, k, 7])
-        pois.append([detector.detect(wand.render(k, i, rng)).xy for i in range(wand.n_frames)])
+    pois = wand.detect(ThresholdDetector(Settings().detection), stream=7)
     samples = wand_samples_from_pois(pois, [c.name for c in rig3], [c.size for c in rig3])
     start = time.perf_counter()
     wand_calibration, wand_report = calibrate_wand(samples)

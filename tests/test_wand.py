@@ -42,12 +42,7 @@ from openmocap.tracking.threshold import ThresholdDetector
 
 def detect_scene(scene: Scene) -> list[list[np.ndarray]]:
     """Every camera's POIs in every frame of a scene rendered in memory."""
-    detector = ThresholdDetector()
-    pois = []
-    for k in range(len(scene.calibration)):
-        rng = np.random.default_rng([scene.seed, k, 1])
-        pois.append([detector.detect(scene.render(k, f, rng)).xy for f in range(scene.n_frames)])
-    return pois
+    return scene.detect(ThresholdDetector())
 
 
 def still_blobs(scene: Scene) -> list[np.ndarray]:

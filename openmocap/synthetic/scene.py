@@ -20,6 +20,7 @@ from openmocap.motion.sources import (
 from openmocap.synthetic.occlusion import hidden_by_capsules, hidden_by_cylinder
 from openmocap.synthetic.render import Clutter, RenderStyle, render_markers
 from openmocap.synthetic.rig import make_rig
+from openmocap.tracking.base import Detector
 from openmocap.types import MarkerTable
 
 CAPSULE_RADIUS = 60.0
@@ -191,6 +192,16 @@ class Scene:
             self.style,
             None if self.clutter is None else self.clutter[camera],
         )
+
+    def detect(self, detector: Detector, stream: int = 1) -> list[list[np.ndarray]]:
+        """Every frame of every camera rendered and detected: per camera, per frame, the
+        POIs' (n, 2) px. Camera k's noise comes from ``default_rng([seed, k, stream])``."""
+        pois = []
+        for k in range(len(self.calibration)):
+            rng = np.random.default_rng([self.seed, k, stream])
+            pois.append([detector.detect(self.render(k, f, rng)).xy
+                         for f in range(self.n_frames)])
+        return pois
 
 
 def build_scene(
