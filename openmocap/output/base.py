@@ -50,3 +50,30 @@ class MarkerWriter(ABC):
             self.close()
         else:
             self.abort(keep_partial=True)
+
+
+class PartialFileWriter(MarkerWriter):
+    """A writer that streams its frames to ``<path>.partial``, opened by the subclass as
+    ``self._file``, counting them in ``n_frames``; what aborting means is shared here."""
+
+    def __init__(self, path: str | Path, names: list[str], rate: float, units: str = "mm") -> None:
+        super().__init__(path, names, rate, units)
+        self.n_frames = 0
+        self.partial_path = self.path.with_name(self.path.name + ".partial")
+        self._file = None
+
+    def abort(self, keep_partial: bool = False) -> None:
+        if self._file is None:
+            return
+        try:
+            self._file.close()
+        except OSError:  # the flush of what a full disk refused fails again: drop it
+            pass
+        self._file = None
+        if self.n_frames == 0 or not keep_partial:
+            self.partial_path.unlink(missing_ok=True)
+
+    def __del__(self) -> None:
+        file = getattr(self, "_file", None)
+        if file is not None:
+            file.close()

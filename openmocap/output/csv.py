@@ -31,7 +31,7 @@ import numpy as np
 
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import PartialFileWriter
 from openmocap.output.spool import Samples, open_unbuffered, samples_of, write_all
 from openmocap.types import Markers3D, MarkerTable
 
@@ -85,7 +85,7 @@ def _check(names: list[str], rate: float) -> None:
         raise ValueError(f"rate must be a positive number of frames per second, got {rate}")
 
 
-class CSVWriter(MarkerWriter):
+class CSVWriter(PartialFileWriter):
     """Streams frames to a tidy CSV (see the module docstring).
 
     ``write(markers, filled=None)`` takes an optional (m,) bool array of
@@ -100,8 +100,6 @@ class CSVWriter(MarkerWriter):
         super().__init__(path, names, rate, units)
         _check(self.names, self.rate)
         self.fsync = fsync
-        self.n_frames = 0
-        self.partial_path = self.path.with_name(self.path.name + ".partial")
         self._rows = _Rows(self.names, self.rate, units)
         try:
             self._file = open_unbuffered(self.partial_path)
@@ -150,19 +148,6 @@ class CSVWriter(MarkerWriter):
             os.replace(self.partial_path, self.path)
         except OSError as err:
             raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
-
-    def abort(self, keep_partial: bool = False) -> None:
-        if self._file is None:
-            return
-        self._file.close()
-        self._file = None
-        if self.n_frames == 0 or not keep_partial:
-            self.partial_path.unlink(missing_ok=True)
-
-    def __del__(self) -> None:
-        file = getattr(self, "_file", None)
-        if file is not None:
-            file.close()
 
 
 def format_samples(samples: Samples) -> str:

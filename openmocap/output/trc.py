@@ -16,7 +16,7 @@ import numpy as np
 
 from openmocap.errors import InputError
 from openmocap.output.atomic import atomic_output, write_atomic
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import PartialFileWriter
 from openmocap.types import Markers3D, MarkerTable
 
 HEADER_KEYS = (
@@ -70,7 +70,7 @@ class _Rows:
         return row.replace("nan", "")
 
 
-class TRCWriter(MarkerWriter):
+class TRCWriter(PartialFileWriter):
     """Streams frames to a TRC file that OpenSim loads.
 
     Every :meth:`write` appends the frame's row to ``<path>.partial`` and
@@ -116,8 +116,6 @@ class TRCWriter(MarkerWriter):
         if not (self.rate > 0 and math.isfinite(self.rate)):
             raise ValueError(f"rate must be a positive number of frames per second, got {rate}")
         self.fsync = fsync
-        self.n_frames = 0
-        self.partial_path = self.path.with_name(self.path.name + ".partial")
         self._decimals = DECIMALS.get(units, 6) if decimals is None else decimals
         self._rows = _Rows(len(self.names), self.rate, self._decimals)
         self._widths: list[list[int]] = [[len(self.names), 0]]  # [markers, rows] runs
@@ -178,22 +176,6 @@ class TRCWriter(MarkerWriter):
                 for _ in range(count):
                     out.write(rows.readline()[:-1] + pad)
         self.partial_path.unlink(missing_ok=True)
-
-    def abort(self, keep_partial: bool = False) -> None:
-        if self._file is None:
-            return
-        try:
-            self._file.close()
-        except OSError:  # the flush of what a full disk refused fails again: drop it
-            pass
-        self._file = None
-        if self.n_frames == 0 or not keep_partial:
-            self.partial_path.unlink(missing_ok=True)
-
-    def __del__(self) -> None:
-        file = getattr(self, "_file", None)
-        if file is not None:
-            file.close()
 
 
 def write_trc(path: str | Path, table: MarkerTable, *, decimals: int | None = None) -> None:
