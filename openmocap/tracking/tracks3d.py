@@ -594,20 +594,12 @@ class Tracks3D:
         packed = parts[0] if len(parts) == 1 else {
             k: np.concatenate([parts[0][k], parts[1][k]]) for k in _PACKED}
         usable = ((self.age == 0) | recent) & self.confirmed
-        # With no partner to vouch for it, a coasting track is re-found only near where it
-        # is predicted, not anywhere in its widened gate: a ghost that lingers near where a
-        # marker was lost must not take the marker's name.
-        partners = packed["partners"]
-        alone = packed["coasting"] & ~((partners >= 0) & usable[np.maximum(partners, 0)]).any(
-            axis=1)
-        reach = np.where(alone, np.minimum(packed["reach"], self.p.gate_mm * self.unit),
-                         packed["reach"])
         return kernels.continuation_pairs(
             np.ascontiguousarray(self.x[rows]), np.ascontiguousarray(self.area[rows]),
-            self.seen_by[rows], partners, packed["distance"], packed["spread"],
-            packed["area"], packed["position"], reach, packed["predicted"],
+            self.seen_by[rows], packed["partners"], packed["distance"], packed["spread"],
+            packed["area"], packed["position"], packed["reach"], packed["predicted"],
             packed["coasting"], where_now, usable, self.p.merge_ratio,
-            self.p.rigid_tolerance_mm * self.unit)
+            self.p.rigid_tolerance_mm * self.unit, self.p.gate_mm * self.unit)
 
     def _record(self, row: int) -> _Lost:
         """A track's column, last position and rigid partners, as :attr:`lost` keeps them."""

@@ -444,7 +444,8 @@ def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
                        partner_rows: np.ndarray, distance: np.ndarray, spread: np.ndarray,
                        record_area: np.ndarray, position: np.ndarray, reach: np.ndarray,
                        predicted: np.ndarray, coasting: np.ndarray, where_now: np.ndarray,
-                       usable: np.ndarray, merge_ratio: float, tolerance: float
+                       usable: np.ndarray, merge_ratio: float, tolerance: float,
+                       alone_reach: float
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which new tracks may continue which lost or coasting ones (see
     :meth:`Tracks3D._reacquire`): (new-track indices, record indices, scores).
@@ -456,7 +457,8 @@ def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
     ``predicted`` (L, 2, 3) within ``reach`` (L,), or a last ``position`` (L, 3)
     within ``reach``. ``where_now`` (T, 3) is each track's position now;
     ``usable`` (T,) the partners that can be asked. The score is the mean
-    deviation of the partner distances in units of three spreads plus ``tolerance``.
+    deviation of the partner distances in units of three spreads plus ``tolerance``. A
+    coasting record with no usable partner is continued only within ``alone_reach``.
     """
     R, L, P, C = x.shape[0], partner_rows.shape[0], partner_rows.shape[1], area.shape[1]
     out_i = np.empty(R * L, np.int64)
@@ -510,7 +512,10 @@ def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
                 continue
             if n_partners == 1 and not (seen_by[i] >= 3 or close):
                 continue
-            if n_partners == 0 and not close:
+            # With no partner to vouch for it, a coasting track is re-found only within
+            # alone_reach of where it is predicted, not anywhere in its widened gate: a ghost
+            # that lingers near where a marker was lost must not take the marker's name.
+            if n_partners == 0 and not (close and gap <= alone_reach):
                 continue
             out_i[n] = i
             out_j[n] = j
