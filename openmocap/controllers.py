@@ -19,9 +19,9 @@ frames instead of slowing the capture.
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -66,14 +66,54 @@ class Signals:
     abort: threading.Event = field(default_factory=threading.Event)
 
 
-def _put(q: queue.Queue, item: object, abort: threading.Event) -> bool:
-    while not abort.is_set():
-        try:
-            q.put(item, timeout=0.1)
-            return True
-        except queue.Full:
-            continue
-    return False
+class FrameQueue:
+    """A bounded FIFO from one producer thread to one consumer thread that wakes the
+    producer in batches: once it found the queue full, only when it is half empty again
+    (so a camera's thread runs many frames per wake-up, not one)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._low = capacity // 2
+        self._items: deque = deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._producer_waits = False
+        self._consumer_waits = False
+
+    def put(self, item: object, abort: threading.Event) -> bool:
+        """Append ``item``, waiting while the queue is full; False if ``abort`` was set."""
+        with self._cond:
+            while len(self._items) >= self.capacity:
+                self._producer_waits = True
+                while self._producer_waits:  # until get() or clear() lets it go
+                    if abort.is_set():
+                        return False
+                    self._cond.wait(0.1)
+            self._items.append(item)
+            if self._consumer_waits:
+                self._consumer_waits = False
+                self._cond.notify_all()
+        return True
+
+    def get(self, abort: threading.Event) -> object:
+        """The oldest item, waiting while there is none; None if ``abort`` was set."""
+        with self._cond:
+            while not self._items:
+                if abort.is_set():
+                    return None
+                self._consumer_waits = True
+                self._cond.wait(0.1)
+            item = self._items.popleft()
+            if self._producer_waits and len(self._items) <= self._low:
+                self._producer_waits = False
+                self._cond.notify_all()
+            return item
+
+    def clear(self) -> None:
+        """Drop every item (and let a waiting producer go on)."""
+        with self._cond:
+            self._items.clear()
+            self._producer_waits = False
+            self._cond.notify_all()
 
 
 class VideoController(threading.Thread):
@@ -95,7 +135,7 @@ class VideoController(threading.Thread):
         self.signals = signals
         self.tracking = tracking
         self.on_grab = on_grab
-        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+        self.queue = FrameQueue(QUEUE_FRAMES)
         self.times = StageTimes()
         self.frames = 0
         self.error: BaseException | None = None
@@ -108,7 +148,7 @@ class VideoController(threading.Thread):
             self.error = err
             self.signals.abort.set()
         finally:
-            _put(self.queue, _END, self.signals.abort)
+            self.queue.put(_END, self.signals.abort)
 
     def _loop(self) -> None:
         clock = time.perf_counter
@@ -129,7 +169,7 @@ class VideoController(threading.Thread):
             self.times.track += t3 - t2
             self.frames += 1
             view = CameraView(frame.camera, frame.index, frame.timestamp, pois, tracked)
-            if not _put(self.queue, view, self.signals.abort):
+            if not self.queue.put(view, self.signals.abort):
                 return
 
 
@@ -176,24 +216,16 @@ class CaptureController(threading.Thread):
             self.error = err
             self.signals.abort.set()
 
-    def _get(self, video: VideoController) -> CameraView | None:
-        while not self.signals.abort.is_set():
-            try:
-                return video.queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
-        return None
-
     def _loop(self) -> None:
         clock = time.perf_counter
         while True:
-            got = [self._get(v) for v in self.videos]
+            got = [v.queue.get(self.signals.abort) for v in self.videos]
             if any(view is None for view in got):
                 # One source ended (the take ends at the shortest camera): let the
                 # others stop and unblock them.
                 self.signals.stop.set()
                 for video in self.videos:
-                    _drain(video.queue)
+                    video.queue.clear()
                 return
             views: list[CameraView] = got  # type: ignore[assignment]
             if len({view.index for view in views}) != 1:
@@ -238,10 +270,3 @@ class CaptureController(threading.Thread):
         markers.residual[rows[ok]] = again.residual[ok]
         markers.cameras[rows[ok]] = again.cameras[ok]
 
-
-def _drain(q: queue.Queue) -> None:
-    while True:
-        try:
-            q.get_nowait()
-        except queue.Empty:
-            return
