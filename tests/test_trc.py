@@ -91,6 +91,29 @@ def test_rows_frames_and_times(tmp_path):
         np.testing.assert_allclose(values, xyz[i], atol=6e-6)
 
 
+@pytest.mark.parametrize("units", ["mm", "cm", "m"])
+def test_numbers_are_written_as_printf_writes_them(tmp_path, units):
+    """Every field is Python's ``%.Nf`` of the value, whatever its size and sign, ties and
+    values that round to zero included; a marker with any non-finite coordinate is blank."""
+    decimals = {"mm": 5, "cm": 6, "m": 8}[units]
+    rng = np.random.default_rng(7)
+    xyz = rng.uniform(-1, 1, (60, 40, 3)) * 10.0 ** rng.uniform(-9, 6, (60, 40, 1))
+    edge = [-0.0, 0.0, -1e-12, 0.5 * 10.0**-decimals, 2.5, 0.125, -9.999995, 999999.999999,
+            1.0000049999999999, 123456.000005]
+    xyz[0, : len(edge), 0] = edge
+    xyz[1, :3] = [[np.nan, 1.0, 2.0], [np.inf, 0.0, 0.0], [1.0, 2.0, -np.inf]]
+    with TRCWriter(tmp_path / "t.trc", names_of(40), 100.0, units) as writer:
+        for frame in xyz:
+            writer.write_xyz(frame)
+    rows = (tmp_path / "t.trc").read_text().split("\n")[5:-1]
+    for i, (row, frame) in enumerate(zip(rows, xyz, strict=True)):
+        fields = [f"{i + 1}", f"{i / 100.0:.6f}"]
+        for marker in frame:
+            ok = np.isfinite(marker).all()
+            fields += [f"{v:.{decimals}f}" if ok else "" for v in marker.tolist()]
+        assert row == "\t".join(fields) + "\t"
+
+
 def test_round_trip(tmp_path):
     xyz = take()
     write_take(tmp_path / "t.trc", xyz, rate=250.0).close()

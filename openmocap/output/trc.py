@@ -13,6 +13,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from openmocap.errors import InputError
 from openmocap.output.atomic import atomic_output, write_atomic
@@ -52,22 +53,95 @@ def trc_header(file_name: str, names: list[str], rate: float, units: str, n_fram
 
 
 class _Rows:
-    """Formats frames as TRC data rows: one ``%`` format per row, no per-value Python code."""
+    """Formats frames as TRC data rows, exactly as ``"%d\t%.6f" + "\t%.Nf" * 3n + "\t\n"``
+    would (blank fields for a marker with any non-finite coordinate), in a compiled kernel;
+    the rare value that lies too near a rounding tie to decide in floating point sends
+    its row through the ``%`` format itself."""
 
     def __init__(self, n_markers: int, rate: float, decimals: int) -> None:
         self.n_markers = n_markers
         self.rate = rate
+        self.decimals = decimals
         self.template = "%d\t%.6f" + f"\t%.{decimals}f" * (3 * n_markers) + "\t\n"
+        # sign, 20 digits, point, decimals and a tab per value, the frame and time, newline
+        self._buffer = np.empty((3 * n_markers + 2) * (24 + max(decimals, 6)) + 2, np.uint8)
 
-    def format(self, index: int, xyz: np.ndarray) -> str:
-        """Row of frame ``index`` (0-based; written as index + 1) from ``xyz`` (n, 3)."""
-        xyz = np.asarray(xyz, dtype=np.float64)
+    def row(self, index: int, xyz: np.ndarray) -> memoryview:
+        """Row of frame ``index`` (0-based; written as index + 1) from ``xyz`` (n, 3), as
+        bytes (a view valid until the next call)."""
+        xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         if xyz.shape != (self.n_markers, 3):
             raise ValueError(f"xyz must have shape ({self.n_markers}, 3), got {xyz.shape}")
+        n = _row_text(index + 1, index / self.rate, xyz, self.decimals, self._buffer)
+        if n < 0:
+            return memoryview(self._format(index, xyz).encode())
+        return memoryview(self._buffer)[:n]
+
+    def format(self, index: int, xyz: np.ndarray) -> str:
+        """:meth:`row` as text."""
+        return bytes(self.row(index, xyz)).decode()
+
+    def _format(self, index: int, xyz: np.ndarray) -> str:
         if not np.isfinite(xyz).all():
             xyz = np.where(np.isfinite(xyz).all(axis=1, keepdims=True), xyz, np.nan)
         row = self.template % (index + 1, index / self.rate, *xyz.ravel().tolist())
         return row.replace("nan", "")
+
+
+@njit(cache=True, nogil=True)
+def _fixed(value: float, decimals: int, out: np.ndarray, at: int) -> int:
+    """Write ``value`` as ``%.{decimals}f`` does at ``out[at:]``: the end, or -1 when it is
+    too near a rounding tie (or too large) to round surely from its double."""
+    scaled = abs(value) * 10.0 ** decimals
+    if not scaled < 1e15:
+        return -1
+    whole = np.floor(scaled)
+    rest = scaled - whole
+    if abs(rest - 0.5) <= 1e-6:
+        return -1
+    n = np.int64(whole) + (1 if rest > 0.5 else 0)
+    if np.signbit(value):
+        out[at] = 45  # "-", as printf writes it even for a value that rounds to zero
+        at += 1
+    unit = np.int64(10) ** decimals
+    whole_part, fraction = n // unit, n % unit
+    length = 1
+    while whole_part >= np.int64(10) ** length:
+        length += 1
+    for k in range(length):
+        out[at + length - 1 - k] = 48 + whole_part % 10
+        whole_part //= 10
+    at += length
+    if decimals > 0:
+        out[at] = 46  # "."
+        for k in range(decimals):
+            out[at + decimals - k] = 48 + fraction % 10
+            fraction //= 10
+        at += decimals + 1
+    return at
+
+
+@njit(cache=True, nogil=True)
+def _row_text(frame: int, time: float, xyz: np.ndarray, decimals: int, out: np.ndarray) -> int:
+    """One TRC row into ``out``: its length, or -1 (see :func:`_fixed`)."""
+    at = _fixed(float(frame), 0, out, 0)
+    out[at] = 9
+    at = _fixed(time, 6, out, at + 1)
+    if at < 0:
+        return -1
+    for m in range(xyz.shape[0]):
+        finite = (np.isfinite(xyz[m, 0]) and np.isfinite(xyz[m, 1])
+                  and np.isfinite(xyz[m, 2]))
+        for k in range(3):
+            out[at] = 9
+            at += 1
+            if finite:
+                at = _fixed(xyz[m, k], decimals, out, at)
+                if at < 0:
+                    return -1
+    out[at] = 9
+    out[at + 1] = 10
+    return at + 2
 
 
 class TRCWriter(PartialFileWriter):
@@ -149,7 +223,7 @@ class TRCWriter(PartialFileWriter):
         if self._file is None:
             raise ValueError(f"{self.path}: write after close or abort")
         try:
-            self._file.write(self._rows.format(self.n_frames, xyz).encode())
+            self._file.write(self._rows.row(self.n_frames, xyz))
             self._file.flush()
             if self.fsync:
                 os.fsync(self._file.fileno())
