@@ -283,14 +283,15 @@ class BatchResult:
 
 def local_cluster(workers: int | None = None, retries: int = DEFAULT_RETRIES):
     """A :class:`~distributed.LocalCluster` of ``workers`` processes (default: one per core),
-    one thread each (a take's own threads share it), quiet, without a dashboard."""
+    one thread each (a take's own threads share it), quiet; its scheduler's web server on
+    a free port (another cluster may hold dask's usual 8787)."""
     import dask
     from distributed import LocalCluster
 
     n = workers or os.cpu_count() or 1
     with dask.config.set({"distributed.scheduler.allowed-failures": retries}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            dashboard_address=None, silence_logs=logging.ERROR)
+                            dashboard_address=":0", silence_logs=logging.ERROR)
 
 
 def run_batch(
