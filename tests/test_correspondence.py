@@ -6,11 +6,9 @@ import numpy as np
 import pytest
 
 from openmocap.calibration.camera import Calibration, CameraModel
-from openmocap.reconstruction import poi_matching
 from openmocap.reconstruction.correspondence import Correspondence, Points3D
 from openmocap.reconstruction.triangulation import triangulate_pixels
 from openmocap.synthetic.rig import make_rig
-from openmocap.tracking.assignment import gated_assignment
 
 NOISE_PX = 0.05
 
@@ -156,28 +154,6 @@ def test_points_are_the_linear_triangulation_of_their_pois(rig: Calibration,
     assert len(points) >= 45
     assert np.abs(points.xyz - xyz).max() < 1e-3
     assert np.abs(points.residual - residual).max() < 1e-4
-
-
-def test_contested_pois_go_to_the_global_optimum() -> None:
-    # Crowded candidates (every row wants several columns): the compiled assignment must
-    # reach the total cost of the exact solution (scipy's, on the contested part).
-    rng = np.random.default_rng(0)
-    for trial in range(20):
-        n_rows, n_cols = 30, 25
-        pairs = np.unique(rng.integers(0, [n_rows, n_cols], (90, 2)), axis=0)
-        cost = rng.random(len(pairs))
-        miss = rng.uniform(0.3, 1.0, n_rows)
-        table = np.column_stack([pairs, cost]).astype(np.float64)
-        match = poi_matching._assign(table, len(table), miss, n_rows, n_cols)
-        taken = match[match >= 0]
-        assert len(np.unique(taken)) == len(taken)  # one row per column at most
-        lookup = {(r, c): w for (r, c), w in zip(pairs.tolist(), cost, strict=True)}
-        ours = sum(lookup[(r, int(match[r]))] if match[r] >= 0 else miss[r]
-                   for r in range(n_rows))
-        rows, cols = gated_assignment(pairs[:, 0], pairs[:, 1], cost, miss, n_rows, n_cols)
-        best = miss.sum() + sum(lookup[(r, c)] - miss[r] for r, c in zip(rows, cols,
-                                                                          strict=True))
-        assert ours == pytest.approx(best, abs=1e-9), trial
 
 
 def test_a_merged_blob_is_not_used(rig: Calibration, markers: np.ndarray) -> None:

@@ -14,12 +14,9 @@ Lookups "which POIs of camera c lie within r px of (u, v)" go through each
 camera's POIs sorted by x (a binary search for the x range, then a test of
 the few inside), so they cost ``log n`` plus the POIs near the point, not n.
 
-Global assignment (:func:`_assign`): a candidate pair is taken directly when
-neither side has another candidate (nearly all of them in steady state);
-each connected component of the contested rest is solved exactly (the
-Hungarian method on that component, with one "stay unmatched" column per
-row), which is the optimum of the whole problem since components do not
-interact.
+Global assignment: :func:`~openmocap.tracking.assignment.match_pairs`, the
+trackers' own (uncontested pairs taken directly, each contested component
+solved exactly).
 """
 
 from __future__ import annotations
@@ -28,7 +25,8 @@ import numpy as np
 from numba import njit
 
 from openmocap.reconstruction.triangulation import project_pixel, undistort_pixel
-from openmocap.tracking.threshold import union_find_root
+from openmocap.tracking.assignment import match_pairs
+from openmocap.tracking.threshold import union_find_root, union_sets
 
 _kernel = njit(cache=True, nogil=True, error_model="numpy")
 
@@ -338,158 +336,17 @@ def _span(sx, start, c, x, r):
     return _bisect(sx, lo, hi, x - r, False), _bisect(sx, lo, hi, x + r, True)
 
 
-# --- gated one-to-one assignment ----------------------------------------------------------
-
-
 @_kernel
-def _hungarian(cost):
-    """Minimum-cost assignment of every row of ``cost`` (n, m), n <= m: column per row."""
-    n, m = cost.shape
-    u = np.zeros(n + 1)
-    v = np.zeros(m + 1)
-    p = np.zeros(m + 1, np.int64)
-    way = np.zeros(m + 1, np.int64)
-    minv = np.empty(m + 1)
-    done = np.empty(m + 1, np.bool_)
-    for i in range(1, n + 1):
-        p[0] = i
-        j0 = 0
-        for j in range(m + 1):
-            minv[j] = np.inf
-            done[j] = False
-        while True:
-            done[j0] = True
-            i0 = p[j0]
-            delta = np.inf
-            j1 = 0
-            for j in range(1, m + 1):
-                if not done[j]:
-                    cur = cost[i0 - 1, j - 1] - u[i0] - v[j]
-                    if cur < minv[j]:
-                        minv[j] = cur
-                        way[j] = j0
-                    if minv[j] < delta:
-                        delta = minv[j]
-                        j1 = j
-            for j in range(m + 1):
-                if done[j]:
-                    u[p[j]] += delta
-                    v[j] -= delta
-                else:
-                    minv[j] -= delta
-            j0 = j1
-            if p[j0] == 0:
-                break
-        while j0 != 0:
-            j1 = way[j0]
-            p[j0] = p[j1]
-            j0 = j1
-    out = np.full(n, -1, np.int64)
-    for j in range(1, m + 1):
-        if p[j] != 0:
-            out[p[j] - 1] = j - 1
-    return out
-
-
-@_kernel
-def _union(parent, i, j):
-    """Join the sets of i and j, the smaller root staying the root."""
-    a, b = union_find_root(parent, i), union_find_root(parent, j)
-    if a < b:
-        parent[b] = a
-    elif b < a:
-        parent[a] = b
-
-
-@_kernel
-def _assign(candidates, k, miss, n_rows, n_cols):
-    """Gated one-to-one assignment of the candidate pairs ``candidates[:k]`` (rows of (row,
-    column, cost)) minimising the total cost, a row left unmatched paying ``miss``
-    (n_rows,): the column of each row, -1 for none.
-
-    Uncontested pairs are taken directly; each connected component of the contested rest is
-    solved exactly (:func:`_hungarian`)."""
+def _assign(candidates, k, miss, n_pois):
+    """:func:`~openmocap.tracking.assignment.match_pairs` of the candidate table's first k
+    rows (row, POI, cost): (matched rows, their POIs)."""
     rows = np.empty(k, np.int64)
-    cols = np.empty(k, np.int64)
+    pois = np.empty(k, np.int64)
     cost = np.empty(k)
     for e in range(k):
-        rows[e], cols[e], cost[e] = int(candidates[e, 0]), int(candidates[e, 1]), \
+        rows[e], pois[e], cost[e] = int(candidates[e, 0]), int(candidates[e, 1]), \
             candidates[e, 2]
-    match = np.full(n_rows, -1, np.int64)
-    per_row = np.zeros(n_rows, np.int64)
-    per_col = np.zeros(n_cols, np.int64)
-    keep = np.empty(k, np.bool_)
-    for e in range(k):
-        keep[e] = cost[e] < miss[rows[e]]
-        if keep[e]:
-            per_row[rows[e]] += 1
-            per_col[cols[e]] += 1
-    contested = 0
-    for e in range(k):
-        if keep[e]:
-            if per_row[rows[e]] == 1 and per_col[cols[e]] == 1:
-                match[rows[e]] = cols[e]
-            else:
-                contested += 1
-    if contested == 0:
-        return match
-    # Components over rows (0..n_rows) and columns (n_rows..): union-find.
-    parent = np.empty(n_rows + n_cols, np.int64)
-    for i in range(n_rows + n_cols):
-        parent[i] = i
-    edges = np.empty(contested, np.int64)
-    n = 0
-    for e in range(k):
-        if keep[e] and not (per_row[rows[e]] == 1 and per_col[cols[e]] == 1):
-            edges[n] = e
-            n += 1
-            _union(parent, rows[e], n_rows + cols[e])
-    root = np.empty(contested, np.int64)
-    for i in range(contested):
-        root[i] = union_find_root(parent, rows[edges[i]])
-    keys = np.empty(contested)
-    for i in range(contested):
-        keys[i] = root[i]
-    order = _argsort(keys)
-    local = np.full(n_rows + n_cols, -1, np.int64)
-    i = 0
-    while i < contested:
-        j = i
-        while j < contested and root[order[j]] == root[order[i]]:
-            j += 1
-        # Component edges order[i:j]: number its rows and columns.
-        nr = nc = 0
-        big = 1.0
-        for q in range(i, j):
-            e = edges[order[q]]
-            if local[rows[e]] < 0:
-                local[rows[e]] = nr
-                nr += 1
-                big += miss[rows[e]]
-            if local[n_rows + cols[e]] < 0:
-                local[n_rows + cols[e]] = nc
-                nc += 1
-            big += abs(cost[e])
-        table = np.full((nr, nc + nr), big)
-        row_of = np.empty(nr, np.int64)
-        col_of = np.empty(nc, np.int64)
-        for q in range(i, j):
-            e = edges[order[q]]
-            a, b = local[rows[e]], local[n_rows + cols[e]]
-            table[a, b] = cost[e]
-            table[a, nc + a] = miss[rows[e]]
-            row_of[a], col_of[b] = rows[e], cols[e]
-        chosen = _hungarian(table)
-        for a in range(nr):
-            b = chosen[a]
-            if b < nc and table[a, b] < big:
-                match[row_of[a]] = col_of[b]
-        for q in range(i, j):
-            e = edges[order[q]]
-            local[rows[e]] = -1
-            local[n_rows + cols[e]] = -1
-        i = j
-    return match
+    return match_pairs(rows, pois, cost, miss, len(miss), n_pois)
 
 
 @_kernel
@@ -549,11 +406,10 @@ def _from_priors(rig, xy, normal, area, offset, used, par, priors, gate_mm, usua
                     cand = _grown(cand, n + 1)
                 cand[n, 0], cand[n, 1], cand[n, 2] = c * T + ti, g, d2
                 n += 1
-    match = _assign(cand, n, miss, C * T, len(xy))
+    rows, pois = _assign(cand, n, miss, len(xy))
     sets = np.full((T, C), -1, np.int64)
-    for r in range(C * T):
-        if match[r] >= 0:
-            sets[r % T, r // T] = match[r]
+    for q in range(len(rows)):
+        sets[rows[q] % T, rows[q] // T] = pois[q]
     points = _accept_all(rig, xy, normal, par, sets, seeds)
     _claim(used, points[2])
     return points
@@ -590,14 +446,13 @@ def _add_cameras(rig, xy, normal, offset, used, par, points):
     if n == 0:
         return points
     miss = np.full(C * k, tol2 + 1e-12)
-    match = _assign(cand, n, miss, C * k, len(xy))
+    rows, pois = _assign(cand, n, miss, len(xy))
     out_xyz, out_res, out_sets = xyz.copy(), points[1].copy(), sets.copy()
     changed = np.zeros(k, np.bool_)
     trial = sets.copy()
-    for r in range(C * k):
-        if match[r] >= 0:
-            trial[r % k, r // k] = match[r]
-            changed[r % k] = True
+    for q in range(len(rows)):
+        trial[rows[q] % k, rows[q] // k] = pois[q]
+        changed[rows[q] % k] = True
     X = np.empty(3)
     err = np.empty(C)
     for p in range(k):
@@ -749,7 +604,7 @@ def _group_sets(edges, n_pois, C, merge):
                 d2 = ((edges[e, 4] - edges[f, 4]) ** 2 + (edges[e, 5] - edges[f, 5]) ** 2
                       + (edges[e, 6] - edges[f, 6]) ** 2)
                 if d2 <= merge2:
-                    _union(parent, e, f)
+                    union_sets(parent, e, f)
     root = np.empty(m, np.int64)
     size = np.zeros(m, np.int64)
     for e in range(m):

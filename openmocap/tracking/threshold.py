@@ -203,6 +203,16 @@ def union_find_root(parent, i):
 
 
 @_kernel
+def union_sets(parent, i, j):
+    """Join the sets of ``i`` and ``j`` in ``parent``, the smaller root staying the root."""
+    a, b = union_find_root(parent, i), union_find_root(parent, j)
+    if a < b:
+        parent[b] = a
+    elif b < a:
+        parent[a] = b
+
+
+@_kernel
 def _label(start, end, stride):
     """Union-find over raster-ordered runs ``[start, end)`` of keys ``row * stride + x``:
     each run's component's first run index (see :func:`label_runs`)."""
@@ -218,12 +228,7 @@ def _label(start, end, stride):
         high = end[b] - stride
         k = above
         while k < b and start[k] <= high:
-            i = union_find_root(parent, k)
-            j = union_find_root(parent, b)
-            if i < j:
-                parent[j] = i
-            elif j < i:
-                parent[i] = j
+            union_sets(parent, k, b)
             k += 1
     for i in range(n):
         # Parents precede their children, so parent[i] is already a root.
