@@ -208,8 +208,15 @@ def project_points(cameras: Rig, xyz: np.ndarray) -> np.ndarray:
     return out
 
 
+UNDISTORT_ITERATIONS = 20
+UNDISTORT_TOLERANCE_PX = 1e-6
+"""Newton's method for undistortion: at most this many steps, and a solution must map back
+within this many pixels."""
+
+
 def undistort_points(
-    cameras: Rig, pixels: np.ndarray, *, max_iterations: int = 20, tolerance_px: float = 1e-6
+    cameras: Rig, pixels: np.ndarray, *, max_iterations: int = UNDISTORT_ITERATIONS,
+    tolerance_px: float = UNDISTORT_TOLERANCE_PX,
 ) -> np.ndarray:
     """Distorted pixels ``(C, N, 2)`` -> undistorted normalised coordinates ``(C, N, 2)``.
 
@@ -372,9 +379,10 @@ def _normal_matrix(points, n, use, P, weight, M):
 
 
 @_kernel
-def _solve_point(points, n, use, P, scale, centre, out):
+def solve_point(points, n, use, P, scale, centre, out):
     """Triangulate point ``n`` of ``points`` (C, N, 2) from the cameras ``use`` (C,) bool
-    (each with a finite observation) into ``out`` (3,), with conditioned ``P`` (C, 3, 4)."""
+    (each with a finite observation) into ``out`` (3,), with conditioned ``P`` (C, 3, 4);
+    for kernels, see :func:`triangulate`."""
     n_cams = points.shape[0]
     weight = np.ones(n_cams)
     M = np.empty((4, 4))
@@ -427,7 +435,7 @@ def _triangulate_points(points, P, min_cameras, scale, centre, out):
             use[c] = np.isfinite(points[c, n, 0]) and np.isfinite(points[c, n, 1])
             seen += use[c]
         if seen >= min_cameras:
-            _solve_point(points, n, use, P, scale, centre, out[n])
+            solve_point(points, n, use, P, scale, centre, out[n])
 
 
 @_kernel
@@ -482,7 +490,7 @@ def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, mi
             seen += use[c]
         if seen < min_cameras:
             continue
-        _solve_point(normalised, n, use, P, scale, centre, point)
+        solve_point(normalised, n, use, P, scale, centre, point)
         best = _rms(R, t, K, dist, pixels, n, use, point)
         xyz[n] = point
         used[n] = use
@@ -493,7 +501,7 @@ def _triangulate_checked(R, t, K, dist, P, scale, centre, pixels, normalised, mi
                     continue
                 trial[:] = use
                 trial[left_out] = False
-                _solve_point(normalised, n, trial, P, scale, centre, point)
+                solve_point(normalised, n, trial, P, scale, centre, point)
                 error = _rms(R, t, K, dist, pixels, n, trial, point)
                 if error < best:
                     best = error

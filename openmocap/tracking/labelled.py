@@ -12,10 +12,13 @@ from numba import njit
 
 from openmocap.labels.labels_file import bind_labels
 from openmocap.reconstruction.triangulation import (
+    UNDISTORT_ITERATIONS,
+    UNDISTORT_TOLERANCE_PX,
     CameraArrays,
+    project_pixel,
     project_points,
-    triangulate,
-    undistort_points,
+    solve_point,
+    undistort_pixel,
 )
 from openmocap.tracking.base import Tracker2D
 from openmocap.tracking.gating import gated_pairs
@@ -220,8 +223,9 @@ class Feedback3D:
             if len(rejected):
                 self._withdraw(c, tracked, rejected, projected[c, rejected])
         measured = np.stack([v.tracked.measured for v in views])  # type: ignore[union-attr]
-        for row in np.flatnonzero(~found & (measured.sum(axis=0) == 1)):
-            gained[row] |= self._seed(views, free, row, int(np.argmax(measured[:, row])))
+        alone = np.flatnonzero(~found & (measured.sum(axis=0) == 1))
+        if len(alone):
+            gained[alone] |= self._seed(views, free, alone, np.argmax(measured[:, alone], axis=0))
         return gained
 
     def remember(self, markers: Markers3D) -> None:
@@ -255,52 +259,33 @@ class Feedback3D:
             np.ascontiguousarray(projected[found]), float(self.radius),
         )
 
-    def _seed(self, views: list[CameraView], free: list[np.ndarray], row: int, a: int) -> bool:
-        """Find label ``row``, measured in camera ``a`` only, in two more cameras.
-
-        Every free POI of every other camera is a candidate partner; a
-        candidate whose two-view triangulation reprojects within half the
-        radius, and that a free POI of some third camera confirms, counts.
-        The label is given only if all such candidates agree (within 10 mm).
-        """
-        point = views[a].tracked.xy[row]  # type: ignore[union-attr]
-        owner = np.concatenate([np.full(len(f), b) for b, f in enumerate(free) if b != a] or [[]])
-        index = np.concatenate([f for b, f in enumerate(free) if b != a] or [[]]).astype(int)
-        n = len(owner)
-        if n == 0:
-            return False
-        owner = owner.astype(int)
-        pixels = np.full((len(views), n, 2), np.nan)
-        pixels[a] = point
-        for b in np.unique(owner):
-            pick = owner == b
-            pixels[b, pick] = views[b].pois.xy[index[pick]]
-        xyz = triangulate(undistort_points(self.rig, pixels), self.rig.extrinsics)
-        projected = project_points(self.rig, xyz)  # (C, n, 2)
-        tight = self.radius / 2
-        pair_ok = np.nanmax(np.linalg.norm(projected - pixels, axis=2), axis=0) <= tight
-        confirm = np.full((len(views), n), -1)  # the confirming POI of each camera, or -1
-        for c in range(len(views)):
-            if c == a or len(free[c]) == 0:
-                continue
-            gap = np.linalg.norm(
-                projected[c][:, None, :] - views[c].pois.xy[free[c]][None, :, :], axis=2
-            )
-            nearest = np.argmin(gap, axis=1)
-            ok = (gap[np.arange(n), nearest] <= tight) & (owner != c) & pair_ok
-            confirm[c, ok] = free[c][nearest[ok]]
-        good = np.flatnonzero((confirm >= 0).any(axis=0))
-        if len(good) == 0 or np.ptp(xyz[good], axis=0).max() > 10.0:  # none, or ambiguous
-            return False
-        k = good[0]
-        chosen = [(int(owner[k]), int(index[k]))]
-        chosen += [(c, int(confirm[c, k])) for c in np.flatnonzero(confirm[:, k] >= 0)]
-        for c, i in chosen:
-            tracked = views[c].tracked
-            assert tracked is not None
-            self._give(c, tracked, np.array([row]), views[c].pois.xy[[i]])
-            free[c] = free[c][free[c] != i]
-        return True
+    def _seed(self, views: list[CameraView], free: list[np.ndarray], rows: np.ndarray,
+              cameras: np.ndarray) -> np.ndarray:
+        """Find labels ``rows``, each measured in ``cameras[i]`` only, in two more cameras
+        (see :func:`_seed_labels`); the free POIs they take are no longer free. Returns
+        (len(rows),) which were found."""
+        offset = np.zeros(len(views) + 1, np.int64)
+        np.cumsum([len(v.pois) for v in views], out=offset[1:])
+        is_free = np.zeros(offset[-1], np.bool_)
+        for c, rows_free in enumerate(free):
+            is_free[offset[c] + rows_free] = True
+        xy = np.ascontiguousarray(np.concatenate([v.pois.xy for v in views]), np.float64)
+        point = np.stack([views[a].tracked.xy[row]  # type: ignore[union-attr]
+                          for row, a in zip(rows.tolist(), cameras.tolist(), strict=True)])
+        rig = self.rig
+        P, scale, centre = rig.conditioned
+        chosen = _seed_labels(
+            np.ascontiguousarray(cameras, np.int64), np.ascontiguousarray(point, np.float64),
+            xy, offset, is_free, rig.K, rig.dist, rig.R, rig.t, P, scale, centre,
+            float(self.radius), UNDISTORT_ITERATIONS, UNDISTORT_TOLERANCE_PX)
+        for i, row in enumerate(rows.tolist()):
+            for c in np.flatnonzero(chosen[i] >= 0).tolist():
+                tracked = views[c].tracked
+                assert tracked is not None
+                poi = int(chosen[i, c])
+                self._give(c, tracked, np.array([row]), views[c].pois.xy[[poi]])
+                free[c] = free[c][free[c] != poi]
+        return (chosen >= 0).any(axis=1)
 
     def _give(self, c: int, tracked: Tracked2D, rows: np.ndarray, xy: np.ndarray) -> None:
         self.trackers[c].correct(rows, xy, measured=True)
@@ -357,3 +342,100 @@ def _free_unambiguous(pois_xy, taken_xy, projections, radius):
             out[k] = j
             k += 1
     return out[:k]
+
+
+@njit(cache=True, nogil=True)
+def _seed_labels(cameras, point, xy, offset, free, K, dist, R, t, P, scale, centre, radius,
+                 iterations, tolerance_px):
+    """For each label measured in one camera only (``cameras`` (r,), at ``point`` (r, 2)
+    px), in order: the free POIs of two more cameras that see it, as (r, C) POI rows
+    (-1: none; a row of -1 where the label was not found). ``xy`` (n, 2) px are all
+    cameras' POIs, camera c's at rows ``offset[c]:offset[c + 1]``; ``free`` (n,) which
+    are free (updated as labels take them); the rig as
+    :class:`~openmocap.reconstruction.triangulation.CameraArrays` holds it, ``P``,
+    ``scale``, ``centre`` its conditioned projections.
+
+    Every free POI of every other camera is a candidate partner; a candidate whose
+    two-view triangulation reprojects within half of ``radius`` px in both views, and
+    that the nearest free POI of some third camera confirms (as near), counts. The
+    label is given (the first candidate with its confirmations) only if all such
+    candidates agree within 10 units."""
+    C, n = len(offset) - 1, len(xy)
+    step_tolerance = 1e-3 * tolerance_px / K[:, 0, 0].max()
+    owner = np.empty(n, np.int64)
+    normal = np.empty((n, 2))
+    for c in range(C):
+        for g in range(offset[c], offset[c + 1]):
+            owner[g] = c
+            normal[g, 0], normal[g, 1] = undistort_pixel(
+                K, dist, c, xy[g, 0], xy[g, 1], iterations, tolerance_px, step_tolerance)
+    tight = radius / 2
+    chosen = np.full((len(cameras), C), -1, np.int64)
+    pair = np.full((C, 1, 2), np.nan)
+    use = np.zeros(C, np.bool_)
+    for i in range(len(cameras)):
+        a = cameras[i]
+        candidates = np.empty(n, np.int64)
+        m = 0
+        for g in range(n):
+            if free[g] and owner[g] != a:
+                candidates[m] = g
+                m += 1
+        if m == 0:
+            continue
+        na = undistort_pixel(K, dist, a, point[i, 0], point[i, 1], iterations, tolerance_px,
+                             step_tolerance)
+        xyz = np.full((m, 3), np.nan)
+        confirm = np.full((m, C), -1, np.int64)
+        good = np.zeros(m, np.bool_)
+        for j in range(m):
+            g = candidates[j]
+            b = owner[g]
+            pair[a, 0, 0], pair[a, 0, 1] = na
+            pair[b, 0, 0], pair[b, 0, 1] = normal[g, 0], normal[g, 1]
+            use[a] = np.isfinite(na[0]) and np.isfinite(na[1])
+            use[b] = np.isfinite(normal[g, 0]) and np.isfinite(normal[g, 1])
+            if use[a] and use[b]:
+                solve_point(pair, 0, use, P, scale, centre, xyz[j])
+            use[a] = use[b] = False
+            pair[a, 0, 0] = pair[a, 0, 1] = pair[b, 0, 0] = pair[b, 0, 1] = np.nan
+            ua, va = project_pixel(R, t, K, dist, a, xyz[j])
+            ub, vb = project_pixel(R, t, K, dist, b, xyz[j])
+            ea = np.sqrt((ua - point[i, 0]) ** 2 + (va - point[i, 1]) ** 2)
+            eb = np.sqrt((ub - xy[g, 0]) ** 2 + (vb - xy[g, 1]) ** 2)
+            if not max(ea, eb) <= tight:
+                continue
+            for c in range(C):
+                if c == a or c == b:
+                    continue
+                u, v = project_pixel(R, t, K, dist, c, xyz[j])
+                nearest, gap = -1, np.inf
+                for h in range(offset[c], offset[c + 1]):
+                    if free[h]:
+                        d = np.sqrt((u - xy[h, 0]) ** 2 + (v - xy[h, 1]) ** 2)
+                        if d < gap:
+                            nearest, gap = h, d
+                if nearest >= 0 and gap <= tight:
+                    confirm[j, c] = nearest
+                    good[j] = True
+        first = -1
+        low = np.full(3, np.inf)
+        high = np.full(3, -np.inf)
+        for j in range(m):
+            if good[j]:
+                if first < 0:
+                    first = j
+                for k in range(3):
+                    low[k] = min(low[k], xyz[j, k])
+                    high[k] = max(high[k], xyz[j, k])
+        if first < 0 or (high - low).max() > 10.0:  # none, or ambiguous
+            continue
+        g = candidates[first]
+        chosen[i, owner[g]] = g - offset[owner[g]]
+        free[g] = False
+        for c in range(C):
+            h = confirm[first, c]
+            if h >= 0:
+                chosen[i, c] = h - offset[c]
+                free[h] = False
+    return chosen
