@@ -37,6 +37,9 @@ from openmocap.synthetic.take import render_take
 from openmocap.take import open_take
 from openmocap.types import Frame
 
+ROUNDS = 5
+"""Runs of the decoded frames; the fastest is the figure (the others met more of the other
+work on a shared machine)."""
 FORTY_MARKERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "opensim" / (
     "test_walking.trc"
 )
@@ -139,7 +142,8 @@ def main() -> None:
     parser.add_argument("--mode", choices=["tracks", "labelled"], default="tracks",
                         help="reconstruction.mode (default: tracks, as `openmocap process`)")
     parser.add_argument("--long-frames", type=int, default=10_000,
-                        help="length of the in-process take for the memory-growth figure")
+                        help="length of the in-process take for the memory-growth figure "
+                             "(under 2000: no such figure)")
     parser.add_argument("--motion", type=Path, default=FORTY_MARKERS,
                         help="BVH/C3D/TRC to render (default: OpenSim's 40-marker walk)")
     args = parser.parse_args()
@@ -164,24 +168,25 @@ def main() -> None:
 
         decoded = [DecodedCamera(PlaybackCamera(take, n)) for n in take.cameras]
         best = None
-        for _ in range(3):
+        for _ in range(ROUNDS):
             summary, wall, _ = run_core(take_path, decoded, out, args.mode)
             best = wall if best is None else min(best, wall)
         assert best is not None
         print(f"process, decoding counted apart: {camera_frames / best:8.0f} camera-frames/s "
-              "(goal >= 4000)")
+              f"(goal >= 4000; the best of {ROUNDS} runs)")
         per = {k: getattr(summary.times, k) / camera_frames * 1e6
                for k in ("detect", "track", "reconstruct", "write")}
         print("per camera-frame, us: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
               + " (reconstruct and write are per rig frame / cameras)")
-        samples = memory_growth(take_path, decoded, out, args.mode, args.long_frames)
-        first, last = min(samples), max(samples)
-        (mb0, n0), (mb1, n1) = samples[first], samples[last]
-        print(f"resident memory over a {args.long_frames}-frame take (the frames played back and "
-              f"forth): {mb0:.0f} MB at frame {first}, {mb1:.0f} MB at frame {last} "
-              f"({(mb1 - mb0) / (last - first) * 1000:+.1f} MB per 1000 frames); output columns "
-              f"{n0} -> {n1} (where the motion turns back, every marker is lost at once and, "
-              "in the tracks mode, comes back as a new column)")
+        if args.long_frames >= 2000:
+            samples = memory_growth(take_path, decoded, out, args.mode, args.long_frames)
+            first, last = min(samples), max(samples)
+            (mb0, n0), (mb1, n1) = samples[first], samples[last]
+            print(f"resident memory over a {args.long_frames}-frame take (the frames played back "
+                  f"and forth): {mb0:.0f} MB at frame {first}, {mb1:.0f} MB at frame {last} "
+                  f"({(mb1 - mb0) / (last - first) * 1000:+.1f} MB per 1000 frames); output "
+                  f"columns {n0} -> {n1} (where the motion turns back, every marker is lost at "
+                  "once and, in the tracks mode, comes back as a new column)")
         del decoded
 
         short, long_ = max(summary.frames // 4, 25), summary.frames
