@@ -55,8 +55,10 @@ def gated_assignment(
         return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
     cols = np.ascontiguousarray(cols, dtype=np.int64)
     cost = np.ascontiguousarray(cost, dtype=np.float64)
-    miss = np.require(np.broadcast_to(np.asarray(miss, dtype=np.float64), (n_rows,)),
-                      np.float64, ["C", "W"])
+    if np.ndim(miss) == 0:
+        miss = np.full(n_rows, float(miss))
+    else:  # a copy: contiguous and writable, as the kernel is compiled for
+        miss = np.array(np.broadcast_to(miss, (n_rows,)), dtype=np.float64)
     out_rows, out_cols = match_pairs(rows, cols, cost, miss, n_rows, n_cols)
     return out_rows.astype(np.intp), out_cols.astype(np.intp)
 

@@ -47,6 +47,7 @@ class LabelTracking:
     ) -> None:
         self.tracker = tracker
         self.names = list(names)
+        self._names = np.array(self.names, dtype=object)
         self.clicks = clicks
         self.bind_distance = bind_distance
         self.dt = dt
@@ -69,7 +70,7 @@ class LabelTracking:
             rows, columns, area = rows[~merged], columns[~merged], area[~merged]
         usual = self.area[rows]
         self.area[rows] = np.where(np.isnan(usual), area, 0.9 * usual + 0.1 * area)
-        pois.labels[columns] = [self.names[i] for i in rows]
+        pois.labels[columns] = self._names[rows]
         return tracked
 
     def accepts(self, rows: np.ndarray, area: np.ndarray) -> np.ndarray:
@@ -219,7 +220,9 @@ class Feedback3D:
                 self._give(c, tracked, want[take], view.pois.xy[free[c][where]])
                 gained[want[take]] = True
                 free[c] = np.delete(free[c], where)
-            rejected = np.setdiff1d(want[tracked.measured[want]], want[take])
+            keep = tracked.measured[want]  # measured, and not given a POI here: withdrawn
+            keep[take] = False
+            rejected = want[keep]
             if len(rejected):
                 self._withdraw(c, tracked, rejected, projected[c, rejected])
         measured = np.stack([v.tracked.measured for v in views])  # type: ignore[union-attr]
