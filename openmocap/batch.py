@@ -95,8 +95,8 @@ LABELS_SETTLE_S = 1.0
 """A label clicked at frame 0 that no 3D point used yet is followed in its camera for up
 to a second (``TrackingReconstructor``): no chunk but the first starts before that."""
 CONVERGE_S = 1.0
-"""Tracked frames, beyond the tracker's memory, for the statistics that pick each track's
-rigid partners (summed over the frames two tracks were seen together) to agree."""
+"""Tracked frames, beyond the tracker's memory, for what it smooths over the frames (a
+track's velocity, its usual blob areas) to forget where the chunk began."""
 
 
 def default_overlap(settings: Settings, rate: float) -> int:
@@ -106,13 +106,19 @@ def default_overlap(settings: Settings, rate: float) -> int:
     A lost marker's name waits ``forget_s`` to be taken back, after its track
     coasted ``coast_s``: a marker lost before the chunk began and seen again in
     its own frames would get a new name (the whole take's tracker gives it its
-    old one). Then :data:`CONVERGE_S` (at least ``rigid_frames``) for the rigid
-    partners. At the default settings that is 31.5 s: chunks pay for takes of
-    minutes; a shorter ``forget_s`` shortens it.
+    old one). What the tracker remembers of the lost track (its rigid partners)
+    is what it measured in the two blocks of ``rigid_window_s`` before
+    (:attr:`~openmocap.tracking.tracks3d.Tracks3D.window`, blocks counted from the
+    take's frame 0): two more blocks. Then :data:`CONVERGE_S`. At the default
+    settings that is 35.5 s: chunks pay for takes of minutes; a shorter
+    ``forget_s`` shortens it.
     """
+    from openmocap.tracking.tracks3d import Tracks3D
+
     tracks = settings.tracks
-    return (math.ceil((tracks.coast_s + tracks.forget_s) * rate)
-            + max(tracks.rigid_frames, round(CONVERGE_S * rate)))
+    window = Tracks3D(1.0 / rate, tracks).window
+    return (math.ceil((tracks.coast_s + tracks.forget_s) * rate) + 2 * window
+            + round(CONVERGE_S * rate))
 
 
 def output_for(take: Path, fmt: str, out_dir: Path | None) -> Path:

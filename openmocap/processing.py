@@ -288,8 +288,12 @@ def process_chunk(
     (tracks mode only), kept in memory rather than written.
 
     The chunk is tracked as a take of its own that begins at ``start``: labels
-    bind to frame 0's POIs, so only the chunk at ``start = 0`` uses them.
+    bind to frame 0's POIs, so only the chunk at ``start = 0`` uses them. Its
+    tracker is told that it begins there (the blocks of its rigid-pair statistics
+    are the whole take's).
     """
+    from openmocap.reconstruction.tracking import TrackingReconstructor
+
     settings = settings or Settings()
     if settings.reconstruction.mode != "tracks":
         raise InputError("--chunks", "needs reconstruction.mode = \"tracks\" (the labelled "
@@ -303,6 +307,9 @@ def process_chunk(
         clicks = {}
     cameras = [_RangeCamera(take, name, start, stop) for name in take.cameras]
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
+    base = core.reconstructor_class
+    if start and issubclass(base, TrackingReconstructor):
+        core.reconstructor_class = type(base.__name__, (base,), {"first_frame": start})
     collector = _Collector(take.path, core.names, take.rate, rig.units)
     summary = core.run([collector])
     names, xyz, residual = collector.table()

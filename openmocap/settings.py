@@ -107,6 +107,13 @@ class TracksSettings:
     """Two tracks whose distance varies less than this (standard deviation) are rigid partners."""
     rigid_frames: int = 25
     """Frames two tracks must be seen together before they count as rigid."""
+    rigid_window_s: float = 2.0
+    """The distances that make two tracks rigid partners are those of the last one to two
+    windows of this length (at least ``rigid_frames``), windows counted from the take's frame
+    0: the tracker forgets older ones, so a time chunk tracked from ``2 * rigid_window_s``
+    earlier (``openmocap batch --chunks``) finds the same partners as the whole take's
+    tracker. At least ``coast_s``, so that a track that dies keeps its partners for taking
+    its name back."""
     rigid_tolerance_mm: float = 3.0
     """A point is not a track's when its distances to the track's rigid partners are off by
     more than three of their spreads plus this."""
@@ -136,6 +143,9 @@ class TracksSettings:
              f"tracks.reid_frames must be at least 1, got {self.reid_frames}"),
             (self.rigid_frames >= 2,
              f"tracks.rigid_frames must be at least 2, got {self.rigid_frames}"),
+            (self.rigid_window_s >= self.coast_s,
+             f"tracks.rigid_window_s ({self.rigid_window_s}) must be at least tracks.coast_s "
+             f"({self.coast_s})"),
         ]
         return out
 

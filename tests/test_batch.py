@@ -202,23 +202,39 @@ def test_stitch_maps_a_chunks_columns_by_the_points_they_share() -> None:
     assert (seam.matched, seam.new, seam.dropped, seam.differing) == (3, 1, 0, 0)
 
 
+def _there_and_back(n_frames: int):
+    """The packaged walk forwards, backwards, forwards... for ``n_frames`` at 100 Hz."""
+    from dataclasses import replace
+
+    from openmocap.motion.sources import default_motion, resample
+
+    walk = resample(default_motion(), 100.0)
+    one = np.concatenate([walk.xyz, walk.xyz[::-1][1:-1]])
+    xyz = np.concatenate([one] * (n_frames // len(one) + 1))[:n_frames]
+    return replace(walk, table=replace(walk.table, xyz=xyz))
+
+
 def test_chunked_take_equals_the_whole_take(tmp_path: Path, local_client) -> None:
     """With the default overlap (the tracker's memory, short here) the stitched take is the
-    whole take's, to the byte: names (labels and M###) and coordinates."""
+    whole take's, to the byte: names (labels and M###) and coordinates. A tracker that
+    never forgets its rigid-pair statistics (``rigid_window_s = 1e6``, as they were before
+    they had a window) gives 187 columns for 189 here, with the same overlap."""
     from openmocap.processing import process_take
     from openmocap.settings import Settings
     from openmocap.synthetic.take import render_take
 
     settings = Settings()
-    settings.update({"tracks": {"forget_s": 0.1, "coast_s": 0.1}}, "test")
-    take = render_take(tmp_path / "long", n_cameras=3, n_frames=250, seed=3)
+    settings.update({"tracks": {"forget_s": 0.1, "coast_s": 0.1, "rigid_window_s": 0.25}},
+                    "test")
+    take = render_take(tmp_path / "long", _there_and_back(1000), n_cameras=3, seed=0)
     (tmp_path / "whole").mkdir()
     process_take(take, tmp_path / "whole" / "long.trc", settings=settings)
     result = run_batch([take], BatchOptions(settings=settings), out_dir=tmp_path / "out",
-                       client=local_client, chunking=Chunking(chunks=2))
+                       client=local_client, chunking=Chunking(chunks=3))
     report = result.reports[0]
-    assert report.status == OK and report.chunks == 2, report.error
-    # The labels settle for 1 s, then the default overlap: 0.2 s + 1 s.
-    assert (report.seams[0].start, report.seams[0].owned) == (100, 220)
+    assert report.status == OK and report.chunks == 3, report.error
+    # The labels settle for 1 s, then the default overlap: 0.2 s, two blocks of 0.25 s, 1 s.
+    assert [(s.start, s.owned, s.differing) for s in report.seams] == [(163, 333, 0),
+                                                                       (496, 666, 0)]
     assert (tmp_path / "out" / "long.trc").read_bytes() == (
         tmp_path / "whole" / "long.trc").read_bytes()

@@ -6,7 +6,8 @@ Every frame, for all tracks at once (arrays over tracks):
   (constant velocity, alpha-beta filtered: ``v += beta * residual / dt``);
   one that is coasting (missed for ``age`` frames) is predicted from its
   rigid partners when two or more were seen last frame -- tracks whose
-  distance to it stayed within ``rigid_mm`` while both were seen -- by the
+  distance to it stayed within ``rigid_mm`` while both were seen (in the
+  current and the previous block of ``rigid_window_s``) -- by the
   rigid motion that keeps its offsets from three of them, or the point at
   its distances from two nearest where their offsets carry it; else it
   keeps its velocity for ``hold_s`` and then holds still, in a gate that
@@ -36,7 +37,8 @@ Every frame, for all tracks at once (arrays over tracks):
 
 Identities: a confirmed track gets an output column. A column is a label
 (from a labelled POI the track's point used, see :meth:`Tracks3D.label`),
-or ``M001``, ``M002``, ... in order of first appearance. When a track dies
+or ``M001``, ``M002``, ... in order of first appearance (in one frame, in the
+order of their POIs). When a track dies
 its column is remembered with its rigid partners and its distances to
 them. A new track (counted from its second frame) that keeps those
 distances for ``reid_frames`` frames in a row (or, for a track still
@@ -90,7 +92,8 @@ class _Lost:
     offsets: np.ndarray  # (p, 3) its position minus each partner's, when last seen
     distance: np.ndarray  # (p,) mean distance to each partner
     spread: np.ndarray  # (p,) standard deviation of that distance
-    count: np.ndarray  # (p,) frames that distance was measured in
+    pairs: np.ndarray  # (3, 2, p) frames, sums of that distance and of its square, per block
+    block: int  # the block of pairs[:, 1] (see Tracks3D.window)
     area: np.ndarray  # (C,) usual blob area in each camera
     track: int = -1  # the track's id
     predicted: np.ndarray | None = None  # (2, 3) where a coasting track may be now
@@ -114,14 +117,22 @@ class Tracks3D:
     dt : frame period, s.
     parameters : TracksSettings
     mm_per_unit : millimetres per unit of the points.
+    first_frame : the take's index of the first frame the tracker is given (a time chunk's
+        first frame): the rigid-pair statistics are kept over blocks of :attr:`window`
+        frames counted from the take's frame 0.
     """
 
     def __init__(self, dt: float, parameters: TracksSettings | None = None,
-                 mm_per_unit: float = 1.0) -> None:
+                 mm_per_unit: float = 1.0, first_frame: int = 0) -> None:
         if not dt > 0:
             raise ValueError(f"dt must be a positive frame period in seconds, got {dt}")
         self.dt = float(dt)
         self.p = parameters or TracksSettings()
+        self.first_frame = int(first_frame)
+        self.window = max(round(self.p.rigid_window_s / self.dt), self.p.rigid_frames)
+        """Frames of a block of the rigid-pair statistics: those read are the previous
+        block's and the current one's, so they forget what is older than two blocks."""
+        self._block = self.first_frame // self.window  # the current block
         self.unit = 1.0 / mm_per_unit  # units per mm
         self.frame = -1
         self.columns: list[str] = []
@@ -150,9 +161,11 @@ class Tracks3D:
         self.n_cameras = 0
         self.area = np.empty((0, 0))  # (T, C) usual blob area in each camera, px (NaN: unknown)
         self.offset = np.empty((0, 0, 3))  # (T, T, 3) x_i - x_j when i was last seen
-        self.n_pair = np.empty((0, 0))
-        self.sum_d = np.empty((0, 0))
-        self.sum_d2 = np.empty((0, 0))
+        # (2, T, T) frames two tracks were seen together, sums of their distance and of its
+        # square: [0] in the previous block, [1] in the current one.
+        self.n_pair = np.empty((2, 0, 0))
+        self.sum_d = np.empty((2, 0, 0))
+        self.sum_d2 = np.empty((2, 0, 0))
         self._predicted = empty3
         self._gate = np.empty(0)
 
@@ -278,7 +291,7 @@ class Tracks3D:
     def commit(self, points: Points3D, track_of_point: np.ndarray) -> TrackFrame:
         """Confirm tracks with enough evidence (giving them columns), update the rigid-pair
         statistics: the frame's :class:`TrackFrame`."""
-        born = self._confirm()
+        born = self._confirm(points.pois, track_of_point)
         self._update_pairs()
         self._predicted = np.empty((0, 3))
         column = kernels.point_columns(self._rows(track_of_point), self.column, self.confirmed)
@@ -444,9 +457,10 @@ class Tracks3D:
             self.offset, self.n_pair, self.sum_d, self.sum_d2, self.x, self.age == 0)
         return ids
 
-    def _confirm(self) -> list[int]:
+    def _confirm(self, pois: np.ndarray, track_of_point: np.ndarray) -> list[int]:
         """Confirm tentative tracks with enough evidence; let new tracks continue lost ones;
-        give the others columns. Returns the columns created."""
+        give the others columns, in the order of the POIs of their points (``pois`` (k, C),
+        the point of each track ``track_of_point`` (k,)). Returns the columns created."""
         # New tracks, and tracks that got an unlabelled column lately (for twice coast_s),
         # may turn out to continue a lost track: look again every frame while they are young
         # (from a track's second frame: most one-frame tracks are chance matches).
@@ -458,9 +472,14 @@ class Tracks3D:
         # A new track that looks like a lost one waits (unwritten) until that is settled,
         # rather than starting a column it would leave a few frames later.
         waiting = {tid for tid, _ in self._streak}
-        born = [self._give_column(row) for row in np.flatnonzero(
+        new = [row for row in np.flatnonzero(
             self.confirmed & (self.column < 0) & (self.age == 0)).tolist()
             if int(self.id[row]) not in waiting]
+        if len(new) > 1:  # not in the order of their rows (births since the tracker began):
+            # a time chunk's tracker names them as the whole take's does.
+            point = dict(zip(self._rows(track_of_point).tolist(), range(len(pois)), strict=True))
+            new.sort(key=lambda row: pois[point[row]].tolist())
+        born = [self._give_column(row) for row in new]
         if replaced:
             self._keep(~np.isin(self.id, replaced))
         return born
@@ -604,26 +623,35 @@ class Tracks3D:
     def _record(self, row: int) -> _Lost:
         """A track's column, last position and rigid partners, as :attr:`lost` keeps them."""
         partners, distance, spread = self._partners(row)
+        pairs = np.stack([m[:, row, partners] for m in (self.n_pair, self.sum_d, self.sum_d2)])
         return _Lost(int(self.column[row]), self.frame - int(self.age[row]), self.x[row].copy(),
-                     self.id[partners], self.offset[row, partners], distance, spread,
-                     self.n_pair[row, partners].copy(), self.area[row].copy(),
-                     int(self.id[row]))
+                     self.id[partners], self.offset[row, partners], distance, spread, pairs,
+                     self._block, self.area[row].copy(), int(self.id[row]))
 
     def _restore_pairs(self, row: int, record: _Lost) -> None:
-        """Carry a continued track's partner statistics over to the track continuing it."""
+        """Add a continued track's partner statistics to the track continuing it (the frames
+        each was seen in), those of its blocks still kept."""
         self._rigidity = None
         partner_rows = self._rows(record.partners)
-        ok = partner_rows >= 0
-        n = record.count[ok]
-        mean, spread = record.distance[ok], record.spread[ok]
-        for name, value in (("n_pair", n), ("sum_d", n * mean),
-                            ("sum_d2", n * (mean * mean + spread * spread))):
-            matrix = getattr(self, name)
-            matrix[row, partner_rows[ok]] = value
-            matrix[partner_rows[ok], row] = value
+        ok = np.flatnonzero(partner_rows >= 0)
+        rows = partner_rows[ok]
+        shift = self._block - record.block
+        for matrix, sums in zip((self.n_pair, self.sum_d, self.sum_d2), record.pairs,
+                                strict=True):
+            for block in range(shift, 2):
+                matrix[block - shift, row, rows] += sums[block, ok]
+                matrix[block - shift, rows, row] += sums[block, ok]
 
     def _update_pairs(self) -> None:
-        """Accumulate the distance of every pair of confirmed tracks seen this frame."""
+        """Accumulate the distance of every pair of confirmed tracks seen this frame (into a
+        new block when this frame begins one)."""
+        block = (self.first_frame + self.frame) // self.window
+        if block != self._block:
+            self._rigidity = None
+            for matrix in (self.n_pair, self.sum_d, self.sum_d2):
+                matrix[0] = matrix[1] if block == self._block + 1 else 0.0
+                matrix[1] = 0.0
+            self._block = block
         seen = np.flatnonzero((self.age == 0) & self.confirmed)
         if len(seen) < 2:
             return

@@ -19,19 +19,20 @@ _kernel = njit(cache=True, nogil=True, error_model="numpy")
 @_kernel
 def rigidity(n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray, rigid_frames: float,
              rigid_spread: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """From the (T, T) pair counts, sums of distances and of their squares: ((T, T) bool
-    rigid partners -- seen together ``rigid_frames`` times, distance spread at most
-    ``rigid_spread`` --, (T, T) mean distance (NaN: never seen together), (T, T) spread)."""
-    T = n_pair.shape[0]
+    """From the (2, T, T) pair counts, sums of distances and of their squares in the previous
+    and the current block (added up): ((T, T) bool rigid partners -- seen together
+    ``rigid_frames`` times, distance spread at most ``rigid_spread`` --, (T, T) mean
+    distance (NaN: not seen together), (T, T) spread)."""
+    T = n_pair.shape[1]
     rigid = np.zeros((T, T), np.bool_)
     mean = np.full((T, T), np.nan)
     spread = np.full((T, T), np.nan)
     for i in range(T):
         for j in range(T):
-            n = n_pair[i, j]
+            n = n_pair[0, i, j] + n_pair[1, i, j]
             if n > 0:
-                m = sum_d[i, j] / n
-                s = np.sqrt(max(sum_d2[i, j] / n - m * m, 0.0))
+                m = (sum_d[0, i, j] + sum_d[1, i, j]) / n
+                s = np.sqrt(max((sum_d2[0, i, j] + sum_d2[1, i, j]) / n - m * m, 0.0))
                 mean[i, j] = m
                 spread[i, j] = s
                 rigid[i, j] = i != j and n >= rigid_frames and s <= rigid_spread
@@ -41,17 +42,17 @@ def rigidity(n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray, rigid_fr
 @_kernel
 def accumulate_pairs(seen: np.ndarray, x: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray,
                      sum_d2: np.ndarray) -> None:
-    """Add this frame's distance of every pair of tracks ``seen`` (rows) to the (T, T) sums,
-    in place."""
+    """Add this frame's distance of every pair of tracks ``seen`` (rows) to the current
+    block's sums (``[1]`` of the (2, T, T) ones), in place."""
     for a in range(len(seen)):
         i = seen[a]
         for b in range(len(seen)):
             j = seen[b]
             d = np.sqrt((x[i, 0] - x[j, 0]) ** 2 + (x[i, 1] - x[j, 1]) ** 2
                         + (x[i, 2] - x[j, 2]) ** 2)
-            n_pair[i, j] += 1.0
-            sum_d[i, j] += d
-            sum_d2[i, j] += d * d
+            n_pair[1, i, j] += 1.0
+            sum_d[1, i, j] += d
+            sum_d2[1, i, j] += d * d
 
 
 @_kernel
@@ -569,21 +570,22 @@ def predict_tracks(x: np.ndarray, v: np.ndarray, age: np.ndarray, confirmed: np.
 def grow_pairs(offset: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray,
                x: np.ndarray, measured: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The (T, T, 3) offsets and (T, T) pair sums grown to the ``n`` tracks of ``x`` (n, 3)
+    """The (T, T, 3) offsets and (2, T, T) pair sums grown to the ``n`` tracks of ``x`` (n, 3)
     (the new ones last): offsets between a new track and every track ``measured`` (n,) in
     the last frame, NaN for the others; the new tracks' sums zero."""
     T, n = offset.shape[0], x.shape[0]
     grown = np.full((n, n, 3), np.nan)
-    grown_n = np.zeros((n, n))
-    grown_d = np.zeros((n, n))
-    grown_d2 = np.zeros((n, n))
+    grown_n = np.zeros((2, n, n))
+    grown_d = np.zeros((2, n, n))
+    grown_d2 = np.zeros((2, n, n))
     for i in range(T):
         for j in range(T):
             for d in range(3):
                 grown[i, j, d] = offset[i, j, d]
-            grown_n[i, j] = n_pair[i, j]
-            grown_d[i, j] = sum_d[i, j]
-            grown_d2[i, j] = sum_d2[i, j]
+            for b in range(2):
+                grown_n[b, i, j] = n_pair[b, i, j]
+                grown_d[b, i, j] = sum_d[b, i, j]
+                grown_d2[b, i, j] = sum_d2[b, i, j]
     for i in range(T, n):
         for j in range(n):
             if measured[j]:
@@ -600,21 +602,22 @@ def grow_pairs(offset: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray, sum_d2
 @_kernel
 def keep_pairs(rows: np.ndarray, offset: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray,
                sum_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The (T, T, 3) offsets and (T, T) pair sums of the tracks ``rows`` (m,) only."""
+    """The (T, T, 3) offsets and (2, T, T) pair sums of the tracks ``rows`` (m,) only."""
     m = len(rows)
     kept = np.empty((m, m, 3))
-    kept_n = np.empty((m, m))
-    kept_d = np.empty((m, m))
-    kept_d2 = np.empty((m, m))
+    kept_n = np.empty((2, m, m))
+    kept_d = np.empty((2, m, m))
+    kept_d2 = np.empty((2, m, m))
     for a in range(m):
         i = rows[a]
         for b in range(m):
             j = rows[b]
             for d in range(3):
                 kept[a, b, d] = offset[i, j, d]
-            kept_n[a, b] = n_pair[i, j]
-            kept_d[a, b] = sum_d[i, j]
-            kept_d2[a, b] = sum_d2[i, j]
+            for k in range(2):
+                kept_n[k, a, b] = n_pair[k, i, j]
+                kept_d[k, a, b] = sum_d[k, i, j]
+                kept_d2[k, a, b] = sum_d2[k, i, j]
     return kept, kept_n, kept_d, kept_d2
 
 
