@@ -72,6 +72,10 @@ BIRTH_FRAMES = 3
 blob's chance match or a marker glimpsed for a frame or two never becomes a column."""
 N_PARTNERS = 6
 """A track's rigid partners are its steadiest six."""
+CLICKED = np.iinfo(np.int64).min // 2
+"""When a track that a label names got its column (:attr:`Tracks3D.since`): never lately, so
+it is never taken for another that was lost (a column given otherwise, even a label taken
+back, is for twice ``coast_s``)."""
 WEAK_REFIND = 0.5
 """A coasting track with no partner to ask re-finds its marker from a two-camera point only
 within this fraction of ``gate_mm`` of a fresh prediction (coasted no longer than
@@ -141,7 +145,6 @@ class Tracks3D:
         self._reserved: dict[str, int] = {}  # label -> column
         self._next_id = 0
         self._next_m = 1
-        self._unnamed = np.zeros(0, bool)  # per column: an M001... one
         self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
@@ -181,7 +184,6 @@ class Tracks3D:
             return self._reserved[name]
         self.columns.append(name)
         self._owner.append(-1)
-        self._unnamed = np.append(self._unnamed, False)
         self._reserved[name] = len(self.columns) - 1
         return len(self.columns) - 1
 
@@ -214,6 +216,7 @@ class Tracks3D:
             self.lost = [lost for lost in self.lost if lost.column != column]
             self._packed = None
             self._set_column(row, column)
+            self.since[row] = CLICKED
             self.confirmed[row] = True
         # A confirmed track that lost its label to another gets a fresh column.
         for row in np.flatnonzero(self.confirmed & (self.column < 0)):
@@ -221,7 +224,6 @@ class Tracks3D:
 
     def _give_column(self, row: int) -> int:
         column = self._new_column()
-        self._unnamed[column] = True
         self._set_column(row, column)
         return column
 
@@ -461,11 +463,11 @@ class Tracks3D:
         """Confirm tentative tracks with enough evidence; let new tracks continue lost ones;
         give the others columns, in the order of the POIs of their points (``pois`` (k, C),
         the point of each track ``track_of_point`` (k,)). Returns the columns created."""
-        # New tracks, and tracks that got an unlabelled column lately (for twice coast_s),
+        # New tracks, and tracks that got a column lately (for twice coast_s, not from a click),
         # may turn out to continue a lost track: look again every frame while they are young
         # (from a track's second frame: most one-frame tracks are chance matches).
         candidates = kernels.confirm_tracks(
-            self.evidence, self.hits, self.age, self.column, self.since, self._unnamed,
+            self.evidence, self.hits, self.age, self.column, self.since,
             self.confirmed, self.frame, float(self.p.birth_evidence), BIRTH_FRAMES,
             max(1, round(2 * self.p.coast_s / self.dt)))
         replaced = self._reacquire(candidates) if len(candidates) else []

@@ -720,13 +720,12 @@ def coasting_candidates(coasting: np.ndarray, rows: np.ndarray, x: np.ndarray, v
 
 @_kernel
 def confirm_tracks(evidence: np.ndarray, hits: np.ndarray, age: np.ndarray,
-                   column: np.ndarray, since: np.ndarray, unnamed: np.ndarray,
-                   confirmed: np.ndarray, frame: int, birth_evidence: float, birth_frames: int,
-                   young_frames: int) -> np.ndarray:
+                   column: np.ndarray, since: np.ndarray, confirmed: np.ndarray, frame: int,
+                   birth_evidence: float, birth_frames: int, young_frames: int) -> np.ndarray:
     """Confirm (in ``confirmed``) the tracks with ``birth_evidence`` and ``birth_frames``
     hits; return the rows that may continue a lost track (see :meth:`Tracks3D._confirm`):
-    seen now, on their second frame or later, with no column or an ``unnamed`` one (per
-    column) given at most ``young_frames`` frames ago."""
+    seen now, on their second frame or later, with no column or one given at most
+    ``young_frames`` frames ago (``since``)."""
     T = len(evidence)
     out = np.empty(T, np.int64)
     n = 0
@@ -738,7 +737,7 @@ def confirm_tracks(evidence: np.ndarray, hits: np.ndarray, age: np.ndarray,
         if column[i] < 0:
             out[n] = i
             n += 1
-        elif len(unnamed) and unnamed[column[i]] and frame - since[i] <= young_frames:
+        elif frame - since[i] <= young_frames:
             out[n] = i
             n += 1
     return out[:n]
