@@ -10,11 +10,15 @@ so the figures are of processing, not of starting workers. For the chunked mode 
 CPU time of each take's longest path (the slowest chunk, then the stitching) is
 printed too: the speed-up on idle cores, whatever else the machine is doing. The long take is the
 packaged walk played forwards and backwards; its tracker forgets lost names after
-``--forget`` s (``tracks.forget_s``; the default 30 s would need a 31 s overlap,
-longer than this machine has time for), and the default overlap follows from it
-(:func:`openmocap.batch.default_overlap`); it is run with its labels and with
-``--no-labels``, whole and in 2 chunks, and each chunked file is compared with the
-whole take's.
+``--forget`` s (``tracks.forget_s``; the default 30 s would need a 35.5 s overlap, longer
+than this machine has time for; every other setting is the default), and the default
+overlap follows from it (:func:`openmocap.batch.default_overlap`: ``coast_s + forget_s``,
+two blocks of ``rigid_window_s`` and 1 s: 7.5 s); it is run with its labels and with
+``--no-labels``, whole and in 2 chunks, and each chunked file is compared with the whole
+take's (they are identical, to the byte). The second chunk tracks the overlap again, so
+the best speed-up of 2 chunks is ``frames / (frames / 2 + overlap)``: 1.33x for 30 s.
+A whole take already keeps two cores busy (a thread per camera), so on a 2-core machine
+the chunks' wall-clock speed-up stays below 1; the CPU path is what spare cores would give.
 """
 
 from __future__ import annotations
