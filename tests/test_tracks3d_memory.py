@@ -5,9 +5,11 @@ remembers, lost and re-found markers included."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from openmocap.errors import InputError
 from openmocap.reconstruction.correspondence import Points3D
-from openmocap.settings import TracksSettings
+from openmocap.settings import Settings, TracksSettings
 from openmocap.tracking.tracks3d import Tracks3D
 
 DT = 0.01
@@ -93,3 +95,12 @@ def test_a_refound_marker_keeps_the_partner_statistics_of_the_blocks_kept() -> N
         count = (tracks.n_pair[:, row].sum(axis=0)).max()
         assert (partners == 4) == carried, (len(hidden), partners, count)
         assert (count > SETTINGS.rigid_frames) == carried, (len(hidden), count)
+
+
+def test_the_window_is_at_least_a_coasting_tracks_life() -> None:
+    settings = Settings()
+    with pytest.raises(InputError, match="rigid_window_s"):
+        settings.update({"tracks": {"rigid_window_s": 0.2}}, "test")  # coast_s is 0.5
+    # Never fewer frames than rigid_frames, whatever the rate.
+    assert Tracks3D(DT, TracksSettings(coast_s=0.1, rigid_window_s=0.1)).window == 25
+    assert Tracks3D(1 / 30, TracksSettings()).window == 60
