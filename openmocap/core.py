@@ -66,8 +66,12 @@ class Core:
         settings: Settings | None = None,
         calibration_source: str = "calibration",
         labels_source: str = "labels",
+        first_frame: int = 0,
     ) -> None:
         self.settings = settings or Settings()
+        self.first_frame = first_frame
+        """The take's index of the cameras' first frame (a time chunk's first frame: the 3D
+        tracker counts the blocks of its rigid-pair statistics from the take's frame 0)."""
         self.calibration_source = calibration_source
         missing = [c.name for c in cameras if c.name not in calibration.names]
         if missing:
@@ -147,6 +151,7 @@ class Core:
                 reconstructor.start(
                     self.rate, settings.tracks, self.names, self.labels,
                     settings.tracking.gate_px(width, height), self.calibration_source,
+                    self.first_frame,
                 )
         else:
             tracking = [self._label_tracking(camera) for camera in self.cameras]

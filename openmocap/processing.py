@@ -292,8 +292,6 @@ def process_chunk(
     tracker is told that it begins there (the blocks of its rigid-pair statistics
     are the whole take's).
     """
-    from openmocap.reconstruction.tracking import TrackingReconstructor
-
     settings = settings or Settings()
     if settings.reconstruction.mode != "tracks":
         raise InputError("--chunks", "needs reconstruction.mode = \"tracks\" (the labelled "
@@ -306,10 +304,7 @@ def process_chunk(
     if start > 0:
         clicks = {}
     cameras = [_RangeCamera(take, name, start, stop) for name in take.cameras]
-    core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
-    base = core.reconstructor_class
-    if start and issubclass(base, TrackingReconstructor):
-        core.reconstructor_class = type(base.__name__, (base,), {"first_frame": start})
+    core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path), start)
     collector = _Collector(take.path, core.names, take.rate, rig.units)
     summary = core.run([collector])
     names, xyz, residual = collector.table()

@@ -97,11 +97,6 @@ class TrackingReconstructor(Reconstructor):
         """POIs of the first ``CHECK_FRAMES`` frames, and how many a 3D point used."""
         self.calibration_source = "calibration"
 
-    first_frame = 0
-    """The take's index of the first frame :meth:`start` is followed by, when it is not given
-    (a time chunk's reconstructor class sets it: see :func:`~openmocap.processing.
-    process_chunk`)."""
-
     def start(
         self,
         rate: float,
@@ -110,18 +105,17 @@ class TrackingReconstructor(Reconstructor):
         clicks: dict[str, dict[str, tuple[float, float]]] | None = None,
         bind_px: float = 8.0,
         calibration_source: str = "calibration",
-        first_frame: int | None = None,
+        first_frame: int = 0,
     ) -> None:
         """Set the frame rate, the tracker's parameters, the label columns (in order), the
         first frame's clicks (camera -> label -> (x, y) px), how far from a click its POI
         may be (px), the calibration's file name (for the error a calibration that
-        does not fit gives) and the take's index of the first frame to come (default
-        :attr:`first_frame`)."""
+        does not fit gives) and the take's index of the first frame to come (a time
+        chunk's)."""
         self.rate = float(rate)
         self.calibration_source = calibration_source
         self.parameters = parameters or TracksSettings()
-        self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit,
-                               self.first_frame if first_frame is None else first_frame)
+        self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit, first_frame)
         self.tracks.reserve(list(names or []))
         self.clicks = dict(clicks or {})
         self.bind_px = bind_px
