@@ -26,6 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from openmocap.calibration.io import load_calibration
 from openmocap.cameras.base import Camera
 from openmocap.cameras.playback import PlaybackCamera
@@ -83,6 +86,20 @@ class PingPongCamera(Camera):
         image = self.frames[phase if phase < len(self.frames) else period - phase].image
         self._next += 1
         return Frame(self.name, self._next - 1, (self._next - 1) / self.rate, image)
+
+
+def threshold_us(decoded: list[DecodedCamera]) -> float:
+    """Microseconds of one ``cv2.threshold`` pass over a frame (the middle frame of the first
+    camera, 200 times, the best of 5 rounds, as ``bench_detection.py`` times it): a yardstick
+    of the machine's speed at the moment."""
+    image = decoded[0].frames[len(decoded[0].frames) // 2].image
+    best = np.inf
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(200):
+            cv2.threshold(image, 110, 255, cv2.THRESH_BINARY)
+        best = min(best, (time.perf_counter() - start) / 200)
+    return best * 1e6
 
 
 def resident_mb() -> float:
@@ -174,6 +191,9 @@ def main() -> None:
         assert best is not None
         print(f"process, decoding counted apart: {camera_frames / best:8.0f} camera-frames/s "
               f"(goal >= 4000; the best of {ROUNDS} runs)")
+        print(f"the machine's speed meanwhile: one cv2.threshold pass over one of these frames "
+              f"{threshold_us(decoded):.1f} us (the issue's scale for this machine: ~10 us; "
+              "a shared host runs slower at times, and every figure here with it)")
         per = {k: getattr(summary.times, k) / camera_frames * 1e6
                for k in ("detect", "track", "reconstruct", "write")}
         print("per camera-frame, us: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
