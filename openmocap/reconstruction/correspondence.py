@@ -290,4 +290,7 @@ class Correspondence:
 def _packed(array: np.ndarray) -> np.ndarray:
     """``array`` as the kernels take it (float64, C-contiguous, writable: one compiled
     version), copied only when it is not."""
-    return np.require(array, np.float64, ["C", "W"])
+    if (array.dtype == np.float64 and array.flags.c_contiguous
+            and array.flags.writeable):
+        return array
+    return np.array(array, dtype=np.float64, order="C")
