@@ -26,6 +26,9 @@ HEADER_KEYS = (
 )
 DECIMALS = {"mm": 5, "cm": 6, "m": 8}
 """Decimals written per unit: 0.01 µm whatever the unit (6 for any other unit)."""
+MAX_KERNEL_DECIMALS = 12
+"""More decimals than this are written by Python's ``%`` format (the kernel rounds from the
+value times ``10 ** decimals``, which must stay well inside 64-bit integers)."""
 
 
 def _check_names(names: list[str]) -> None:
@@ -72,7 +75,9 @@ class _Rows:
         xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         if xyz.shape != (self.n_markers, 3):
             raise ValueError(f"xyz must have shape ({self.n_markers}, 3), got {xyz.shape}")
-        n = _row_text(index + 1, index / self.rate, xyz, self.decimals, self._buffer)
+        n = -1
+        if self.decimals <= MAX_KERNEL_DECIMALS:
+            n = _row_text(index + 1, index / self.rate, xyz, self.decimals, self._buffer)
         if n < 0:
             return memoryview(self._format(index, xyz).encode())
         return memoryview(self._buffer)[:n]
