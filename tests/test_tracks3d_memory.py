@@ -47,6 +47,13 @@ def table(tracks: Tracks3D, xyz: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(a[np.ix_(order, order)] for a in tracks.rigidity())
 
 
+def velocity(tracks: Tracks3D, xyz: np.ndarray) -> np.ndarray:
+    """(k, 3) the velocities of the tracks measured this frame, in the order of ``xyz``."""
+    seen = np.flatnonzero(tracks.age == 0)
+    return np.stack([tracks.v[seen[np.flatnonzero((tracks.x[seen] == p).all(axis=1))[0]]]
+                     for p in xyz])
+
+
 def test_a_tracker_started_late_reaches_the_whole_takes_state() -> None:
     frames = walk(300, hidden=range(120, 170))  # the marker dies at ~131, is re-found
     whole = Tracks3D(DT, SETTINGS)
@@ -68,6 +75,9 @@ def test_a_tracker_started_late_reaches_the_whole_takes_state() -> None:
         assert len(mine) == len(written), f
         for a, b in zip(table(late, xyz), table(whole, xyz), strict=True):
             np.testing.assert_array_equal(a, b, err_msg=f"frame {f}")
+        if f >= start + 2 * late.window + 25:  # a velocity's start dies out in ~25 frames
+            np.testing.assert_array_equal(velocity(late, xyz), velocity(whole, xyz),
+                                          err_msg=f"frame {f}")
         if len(other) == len(written):
             spread = table(misaligned, xyz)[2]
             differs |= not np.array_equal(spread, table(whole, xyz)[2], equal_nan=True)

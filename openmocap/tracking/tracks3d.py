@@ -388,7 +388,7 @@ class Tracks3D:
                 areas: np.ndarray) -> None:
         kernels.update_tracks(
             rows.astype(np.int64), np.ascontiguousarray(xyz), n_cameras.astype(np.int64),
-            np.ascontiguousarray(areas), self._predicted, self.x, self.v, self.age,
+            np.ascontiguousarray(areas), self.x, self.v, self.age,
             self.seen_by, self.hits, self.evidence, self.area, self.offset, self.dt,
             self.p.beta)
 

@@ -171,7 +171,7 @@ def rigid_keep(rows: np.ndarray, xyz: np.ndarray, rigid: np.ndarray, mean: np.nd
 
 @_kernel
 def update_tracks(rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray, areas: np.ndarray,
-                  predicted: np.ndarray, x: np.ndarray, v: np.ndarray, age: np.ndarray,
+                  x: np.ndarray, v: np.ndarray, age: np.ndarray,
                   seen_by: np.ndarray, hits: np.ndarray, evidence: np.ndarray,
                   area: np.ndarray, offset: np.ndarray, dt: float, beta: float) -> None:
     """Update the tracks ``rows`` with their points ``xyz`` (n, 3), in place: position,
@@ -193,8 +193,8 @@ def update_tracks(rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray, area
         for d in range(3):
             if gap > 1 or young:
                 v[r, d] = (xyz[a, d] - x[r, d]) / (dt * gap)
-            else:
-                v[r, d] += (beta / dt) * (xyz[a, d] - predicted[r, d])
+            else:  # v += beta / dt * (z - (x + v dt)), written so that a difference dies out
+                v[r, d] = (1.0 - beta) * v[r, d] + (beta / dt) * (xyz[a, d] - x[r, d])
             x[r, d] = xyz[a, d]
         age[r] = 0
         seen_by[r] = n_cameras[a]
