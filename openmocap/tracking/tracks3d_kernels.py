@@ -17,6 +17,16 @@ _kernel = njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_kernel
+def _merged(areas: np.ndarray, usual: np.ndarray, merge_ratio: float) -> bool:
+    """Whether some camera's blob (``areas`` (C,) px) is ``merge_ratio`` times the track's
+    ``usual`` one there (NaN never is): two markers merged into one blob."""
+    for c in range(len(areas)):
+        if areas[c] > merge_ratio * usual[c]:
+            return True
+    return False
+
+
+@_kernel
 def rigidity(n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray, rigid_frames: float,
              rigid_spread: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """From the (2, T, T) pair counts, sums of distances and of their squares in the previous
@@ -74,7 +84,7 @@ def candidate_pairs(predicted: np.ndarray, gate: np.ndarray, xyz: np.ndarray, we
     only within ``weak_refind * base`` of a prediction no older than ``hold``
     frames. Returns (track rows, point rows, costs).
     """
-    T, K, C = predicted.shape[0], xyz.shape[0], areas.shape[1]
+    T, K = predicted.shape[0], xyz.shape[0]
     usable = np.zeros(T, np.bool_)
     for j in range(T):
         usable[j] = age[j] == 0 and confirmed[j]
@@ -94,12 +104,7 @@ def candidate_pairs(predicted: np.ndarray, gate: np.ndarray, xyz: np.ndarray, we
                 continue
             if weak[k] and not d2 <= base * base:
                 continue
-            merged = False
-            for c in range(C):
-                if areas[k, c] > merge_ratio * track_area[t, c]:
-                    merged = True
-                    break
-            if merged:
+            if _merged(areas[k], track_area[t], merge_ratio):
                 continue
             checked = 0
             consistent = 0
@@ -461,7 +466,7 @@ def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
     deviation of the partner distances in units of three spreads plus ``tolerance``. A
     coasting record with no usable partner is continued only within ``alone_reach``.
     """
-    R, L, P, C = x.shape[0], partner_rows.shape[0], partner_rows.shape[1], area.shape[1]
+    R, L, P = x.shape[0], partner_rows.shape[0], partner_rows.shape[1]
     out_i = np.empty(R * L, np.int64)
     out_j = np.empty(R * L, np.int64)
     out_s = np.empty(R * L)
@@ -489,12 +494,7 @@ def continuation_pairs(x: np.ndarray, area: np.ndarray, seen_by: np.ndarray,
             if not near:
                 continue
             close = coasting[j]
-            merged = False
-            for c in range(C):
-                if area[i, c] > merge_ratio * record_area[j, c]:
-                    merged = True
-                    break
-            if merged:
+            if _merged(area[i], record_area[j], merge_ratio):
                 continue
             fits = True
             score = 0.0
