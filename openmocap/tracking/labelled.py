@@ -265,7 +265,7 @@ class Feedback3D:
     def _seed(self, views: list[CameraView], free: list[np.ndarray], rows: np.ndarray,
               cameras: np.ndarray) -> np.ndarray:
         """Find labels ``rows``, each measured in ``cameras[i]`` only, in two more cameras
-        (see :func:`_seed_labels`); the free POIs they take are no longer free. Returns
+        (see :func:`_seed_labels`), from the ``free`` POIs of each camera. Returns
         (len(rows),) which were found."""
         offset = np.zeros(len(views) + 1, np.int64)
         np.cumsum([len(v.pois) for v in views], out=offset[1:])
@@ -287,7 +287,6 @@ class Feedback3D:
                 assert tracked is not None
                 poi = int(chosen[i, c])
                 self._give(c, tracked, np.array([row]), views[c].pois.xy[[poi]])
-                free[c] = free[c][free[c] != poi]
         return (chosen >= 0).any(axis=1)
 
     def _give(self, c: int, tracked: Tracked2D, rows: np.ndarray, xy: np.ndarray) -> None:
