@@ -51,6 +51,8 @@ FORTY_MARKERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" /
 class DecodedCamera(Camera):
     """A take's camera with every frame decoded in memory beforehand."""
 
+    live = False
+
     def __init__(self, source: PlaybackCamera) -> None:
         self.name, self.size, self.rate = source.name, source.size, source.rate
         with source:
@@ -70,6 +72,8 @@ class DecodedCamera(Camera):
 class PingPongCamera(Camera):
     """A decoded camera played forwards, backwards, forwards... for ``n_frames`` frames:
     an arbitrarily long take whose markers move continuously."""
+
+    live = False
 
     def __init__(self, source: DecodedCamera, n_frames: int) -> None:
         self.name, self.size, self.rate = source.name, source.size, source.rate

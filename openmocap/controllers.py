@@ -1,7 +1,8 @@
 """The threads of a capture, as in the original (thesis section 4.8).
 
 - One :class:`VideoController` per camera: grab -> detect (-> track), and
-  hand the result to a bounded queue.
+  hand the result to a bounded queue (a take's frames in batches of
+  ``DETECT_BATCH``, detected in one call).
 - One :class:`CaptureController`: takes the same frame index from every
   camera's queue, (tracks,) reconstructs, writes, and publishes the latest
   frame for a preview.
@@ -31,7 +32,7 @@ from openmocap.cameras.base import Camera
 from openmocap.output.base import MarkerWriter
 from openmocap.reconstruction.base import Reconstructor
 from openmocap.reconstruction.triangulation import CameraArrays
-from openmocap.tracking.base import Detector
+from openmocap.tracking.base import DETECT_BATCH, Detector
 from openmocap.tracking.labelled import Feedback3D, LabelTracking
 from openmocap.types import CameraView, Frame, Markers3D, Tracked2D
 
@@ -152,24 +153,36 @@ class VideoController(threading.Thread):
 
     def _loop(self) -> None:
         clock = time.perf_counter
-        while not self.signals.stop.is_set() and not self.signals.abort.is_set():
+        # A take is read DETECT_BATCH frames ahead and detected in one call; a live camera
+        # frame by frame (a batch would wait for its last frame).
+        batch = 1 if self.camera.live else DETECT_BATCH
+        signals = self.signals
+        while not signals.stop.is_set() and not signals.abort.is_set():
             t0 = clock()
-            frame = self.camera.grab()
+            frames = []
+            while len(frames) < batch:
+                frame = self.camera.grab()
+                if frame is None:
+                    break
+                if self.on_grab is not None:
+                    self.on_grab(frame)
+                frames.append(frame)
             t1 = clock()
-            if frame is None:
+            if not frames:
                 return
-            if self.on_grab is not None:
-                self.on_grab(frame)
-            pois = self.detector.detect(frame.image)
+            found = self.detector.detect_many([frame.image for frame in frames])
             t2 = clock()
-            tracked = None if self.tracking is None else self.tracking.step(pois)
-            t3 = clock()
             self.times.grab += t1 - t0
             self.times.detect += t2 - t1
-            self.times.track += t3 - t2
-            self.frames += 1
-            view = CameraView(frame.camera, frame.index, frame.timestamp, pois, tracked)
-            if not self.queue.put(view, self.signals.abort):
+            for frame, pois in zip(frames, found, strict=True):
+                t2 = clock()
+                tracked = None if self.tracking is None else self.tracking.step(pois)
+                self.times.track += clock() - t2
+                self.frames += 1
+                view = CameraView(frame.camera, frame.index, frame.timestamp, pois, tracked)
+                if not self.queue.put(view, signals.abort):
+                    return
+            if len(frames) < batch:  # the source ended
                 return
 
 

@@ -12,6 +12,7 @@ from numba.core.registry import CPUDispatcher
 from openmocap.settings import DetectionSettings
 from openmocap.synthetic.render import RenderStyle, isolated_markers_scene, render_markers
 from openmocap.tracking import threshold as threshold_module
+from openmocap.tracking.base import DETECT_BATCH
 from openmocap.tracking.threshold import (
     ThresholdDetector,
     blobs_from_runs,
@@ -293,6 +294,27 @@ def test_detector_uses_the_settings_area_limits_in_percent() -> None:
     np.testing.assert_allclose(binary.xy, detect_blobs(image, 80, 1, 100, "binary").xy)
     with pytest.raises(ValueError, match="centroid"):
         ThresholdDetector(DetectionSettings(centroid="mean"))
+
+
+def test_a_batch_of_frames_gives_what_each_frame_gives() -> None:
+    # One compiled call for DETECT_BATCH frames; other lengths go frame by frame.
+    for centroid in ("weighted", "binary"):
+        detector = ThresholdDetector(DetectionSettings(centroid=centroid, min_area_pct=0.01))
+        for n in (DETECT_BATCH, 3):
+            images = [render_markers((200, 150), rng.uniform(10, 140, (6, 2)),
+                                     rng.uniform(1, 5, 6), rng)
+                      for rng in (np.random.default_rng(k) for k in range(n))]
+            images[1] = images[1].copy()[:, ::-1]  # not contiguous
+            found = detector.detect_many(images)
+            assert len(found) == n
+            for image, pois in zip(images, found, strict=True):
+                alone = detector.detect(image)
+                assert len(pois.xy) > 0
+                np.testing.assert_array_equal(pois.xy, alone.xy)
+                np.testing.assert_array_equal(pois.area, alone.area)
+    with pytest.raises(ValueError, match="one size"):
+        detector.detect_many([np.zeros((10, 10), np.uint8)] * (DETECT_BATCH - 1)
+                             + [np.zeros((10, 11), np.uint8)])
 
 
 def test_concurrent_threads_get_their_own_results() -> None:

@@ -1,11 +1,18 @@
-"""The queue between a camera's thread and the capture thread (real threads)."""
+"""A camera's thread and the queue between it and the capture thread (real threads)."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from openmocap.controllers import FrameQueue
+import numpy as np
+import pytest
+
+from openmocap.cameras.base import Camera
+from openmocap.controllers import FrameQueue, Signals, VideoController
+from openmocap.tracking.base import DETECT_BATCH
+from openmocap.tracking.threshold import ThresholdDetector
+from openmocap.types import Frame, POIs
 
 
 def _wait_for(condition, seconds: float = 5.0) -> bool:
@@ -76,3 +83,45 @@ def test_clear_drops_the_items_and_frees_the_producer():
     queue.clear()
     assert done.wait(5)
     assert queue.get(abort) == 3
+
+
+class _Frames(Camera):
+    """``n`` frames, each with one bright pixel at x = its index."""
+
+    def __init__(self, n: int, live: bool) -> None:
+        self.name, self.size, self.rate, self.live, self.n = "cam", (64, 8), 100.0, live, n
+        self.index = 0
+
+    def grab(self) -> Frame | None:
+        if self.index >= self.n:
+            return None
+        image = np.zeros((8, 64), np.uint8)
+        image[4, self.index] = 255
+        self.index += 1
+        return Frame(self.name, self.index - 1, (self.index - 1) / self.rate, image)
+
+
+class _Counting(ThresholdDetector):
+    def __init__(self) -> None:
+        self.calls: list[int] = []
+        super().__init__()  # which compiles the kernels by calling detect_many
+        self.calls.clear()
+
+    def detect_many(self, images: list[np.ndarray]) -> list[POIs]:
+        self.calls.append(len(images))
+        return super().detect_many(images)
+
+
+@pytest.mark.parametrize("live", [False, True])
+def test_a_take_is_detected_in_batches_and_a_live_camera_frame_by_frame(live: bool):
+    n = 2 * DETECT_BATCH + 3
+    detector = _Counting()
+    video = VideoController(_Frames(n, live), detector, Signals())
+    video.start()
+    views = [video.queue.get(Signals().abort) for _ in range(n + 1)]
+    video.join(5)
+    assert views[-1] is None and video.error is None  # the end of the source
+    assert [view.index for view in views[:-1]] == list(range(n))
+    assert [view.pois.xy[:, 0].tolist() for view in views[:-1]] == [[i] for i in range(n)]
+    assert detector.calls == ([1] * n if live else [DETECT_BATCH, DETECT_BATCH, 3])
+    assert video.frames == n

@@ -18,6 +18,9 @@ class Camera(ABC):
     name: str
     size: tuple[int, int]
     rate: float
+    live: bool = True
+    """Frames come in real time. False for a source read as fast as it decodes (a take):
+    its video thread then reads a few frames ahead and detects them in one call."""
 
     def open(self) -> None:  # noqa: B027 - optional hook
         """Acquire the device or file."""

@@ -20,6 +20,8 @@ class PlaybackCamera(Camera):
     that throughput can be reported with decoding counted apart.
     """
 
+    live = False
+
     def __init__(self, take: Take, name: str, n_frames: int | None = None) -> None:
         self.take = take
         self.name = name

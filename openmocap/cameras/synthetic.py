@@ -62,6 +62,7 @@ class SyntheticCamera(Camera):
         self.size = model.size
         self.rate = float(rate)
         self.realtime = realtime
+        self.live = realtime
         self.loop = loop
         if scene is None:
             prepared = prepare_motion(motion, rate, n_frames)

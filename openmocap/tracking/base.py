@@ -9,6 +9,10 @@ import numpy as np
 from openmocap.settings import DetectionSettings, TrackingSettings
 from openmocap.types import POIs, Tracked2D
 
+DETECT_BATCH = 8
+"""Frames a camera's thread reads ahead from a source that is not live and hands to
+:meth:`Detector.detect_many` at once."""
+
 
 class Detector(ABC):
     """Finds the points of interest (marker images) in one grayscale frame.
@@ -23,6 +27,12 @@ class Detector(ABC):
     @abstractmethod
     def detect(self, image: np.ndarray) -> POIs:
         """``(height, width)`` uint8 image -> the POIs found in it (sub-pixel, pixels)."""
+
+    def detect_many(self, images: list[np.ndarray]) -> list[POIs]:
+        """:meth:`detect` of each of one camera's frames, in order. A subclass may do them
+        in one call: a compiled detector that lets go of Python's lock once for all of
+        them leaves it to the other threads for longer."""
+        return [self.detect(image) for image in images]
 
 
 class Tracker2D(ABC):

@@ -18,9 +18,12 @@ parallel) on horizontal *runs* of bright pixels rather than on a label image:
 
 Cost: one pass over the frame, about as long as one ``cv2.threshold``, plus
 work proportional to the bright pixels and runs (``benchmarks/bench_detection.py``
-prints the figures). The kernels are compiled on first use (seconds) and cached
-on disk by numba (in ``__pycache__`` beside this file, or ``NUMBA_CACHE_DIR``);
-:class:`ThresholdDetector` compiles or loads them when it is constructed.
+prints the figures). A take's frames come in batches of ``DETECT_BATCH`` per camera,
+detected in one call (:meth:`ThresholdDetector.detect_many`), so that a camera's thread
+takes Python's lock back once per batch rather than once per frame. The kernels are
+compiled on first use (seconds) and cached on disk by numba (in ``__pycache__`` beside
+this file, or ``NUMBA_CACHE_DIR``); :class:`ThresholdDetector` compiles or loads them when
+it is constructed.
 
 Centroids (pixel ``image[r, c]`` is at ``(x, y) = (c, r)``):
 
@@ -42,7 +45,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 from openmocap.settings import DetectionSettings
-from openmocap.tracking.base import Detector
+from openmocap.tracking.base import DETECT_BATCH, Detector
 from openmocap.types import POIs
 
 CENTROIDS = ("weighted", "binary")
@@ -323,6 +326,15 @@ def _detect(image, threshold, weighted, min_area, max_area):
     return _measure(_label(start, end, stride), runs, weight, weight_x, min_area, max_area)
 
 
+@_kernel
+def _detect_many(images, threshold, weighted, min_area, max_area):
+    """:func:`_detect` of each image of a tuple (a camera's batch), in one call."""
+    found = []
+    for image in images:
+        found.append(_detect(image, threshold, weighted, min_area, max_area))
+    return found
+
+
 def _check_image(image: np.ndarray) -> np.ndarray:
     """A C-contiguous read-only view (or copy) of ``image``: the kernels are compiled for
     read-only images only, so writable and read-only frames share one compiled version."""
@@ -516,6 +528,7 @@ class ThresholdDetector(Detector):
         super().__init__(settings)
         _check_options(self.settings.threshold, self.settings.centroid)
         detect_blobs(np.zeros((1, 1), np.uint8), self.settings.threshold)
+        self.detect_many([np.zeros((1, 1), np.uint8)] * DETECT_BATCH)
 
     def detect(self, image: np.ndarray) -> POIs:
         image = _check_image(image)
@@ -526,3 +539,15 @@ class ThresholdDetector(Detector):
         xy, area = _detect(image, int(settings.threshold), settings.centroid == "weighted",
                            float(low), float(high))
         return POIs(xy, area)
+
+    def detect_many(self, images: list[np.ndarray]) -> list[POIs]:
+        if len(images) != DETECT_BATCH:  # compiled for that many only (the read-ahead)
+            return [self.detect(image) for image in images]
+        batch = tuple(_check_image(image) for image in images)
+        h, w = batch[0].shape
+        if any(image.shape != (h, w) for image in batch):
+            raise ValueError("detect_many needs frames of one size")
+        low, high = self.settings.area_limits(w, h)
+        found = _detect_many(batch, int(self.settings.threshold),
+                             self.settings.centroid == "weighted", float(low), float(high))
+        return [POIs(xy, area) for xy, area in found]
