@@ -269,25 +269,30 @@ class Tracks3D:
         self.frame += 1
         if len(self._predicted) != len(self.id):
             self.predict()
-        K, T = len(points), len(self.id)
+        K = len(points)
         if areas is None:
             areas = np.full((K, self.n_cameras or points.pois.shape[1]), np.nan)
         self._ensure_cameras(points.pois.shape[1])
-        track_of_point = np.full(K, -1, np.int64)
-        rows = cols = np.empty(0, np.intp)
-        n_cameras = points.n_cameras
-        if T and K:
-            rows, cols = self._assign(points.xyz, areas, n_cameras)
-            rows, cols = self._check_rigid(rows, points.xyz[cols], cols)
-        matched = np.zeros(T, bool)
-        matched[rows] = True
-        self._update(rows, points.xyz[cols], n_cameras[cols], areas[cols])
-        track_of_point[cols] = self.id[rows]
-        self._bury(~matched)
-        taken = np.zeros(K, bool)
-        taken[cols] = True
-        free = np.flatnonzero(~taken)
-        track_of_point[free] = self._spawn(points.xyz[free], n_cameras[free], areas[free])
+        gate = self._gate * self.unit
+        rigid, mean, spread = self.rigidity()
+        # Tentative tracks pay more: confirmed ones keep their points first. Each partner
+        # that agrees makes the pair likelier: a chance agreement within a few mm is a few
+        # percent likely, a likelihood ratio of e^4 (8 in these units, twice the NLL). A
+        # partner's prediction over one frame is off by a few mm on a fast limb.
+        extra = np.where(self.confirmed, 0.0, 3.0)
+        miss = 9.0 + 6.0 * np.log(gate / 3.0) + extra + 1e-9
+        track_of_point, n_cameras, dead, free = kernels.associate_points(
+            self.id, self._predicted, gate, miss, points.xyz, points.pois,
+            np.ascontiguousarray(areas, np.float64), self.area, self.p.merge_ratio, self.age,
+            self.confirmed, rigid, mean, spread, (self.p.rigid_tolerance_mm + 5.0) * self.unit,
+            self.p.gate_mm * self.unit, max(1, round(self.p.hold_s / self.dt)), WEAK_REFIND,
+            extra, self.p.rigid_tolerance_mm * self.unit, self.x, self.v, self.seen_by,
+            self.hits, self.evidence, self.offset, self.dt, self.p.beta,
+            max(1, round(self.p.coast_s / self.dt)))
+        self._bury(dead)
+        free = np.flatnonzero(free)
+        if len(free):
+            track_of_point[free] = self._spawn(points.xyz[free], n_cameras[free], areas[free])
         return track_of_point
 
     def commit(self, points: Points3D, track_of_point: np.ndarray) -> TrackFrame:
@@ -336,26 +341,6 @@ class Tracks3D:
             track_id = self._alias[track_id]
         return track_id
 
-    def _assign(self, xyz: np.ndarray, areas: np.ndarray, n_cameras: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """Gated global assignment of points to tracks: (track rows, point rows)."""
-        gate = self._gate * self.unit
-        base = self.p.gate_mm * self.unit
-        rigid, mean, spread = self.rigidity()
-        # Tentative tracks pay more: confirmed ones keep their points first. Each partner
-        # that agrees makes the pair likelier: a chance agreement within a few mm is a few
-        # percent likely, a likelihood ratio of e^4 (8 in these units, twice the NLL). A
-        # partner's prediction over one frame is off by a few mm on a fast limb.
-        extra = np.where(self.confirmed, 0.0, 3.0)
-        t, k, cost = kernels.candidate_pairs(
-            self._predicted, gate, xyz, n_cameras <= 2, areas, self.area, self.p.merge_ratio,
-            self.age, self.confirmed, rigid, mean, spread,
-            (self.p.rigid_tolerance_mm + 5.0) * self.unit, base,
-            max(1, round(self.p.hold_s / self.dt)), WEAK_REFIND, extra)
-        log_s = 6.0 * np.log(gate / 3.0)
-        miss = 9.0 + log_s + extra + 1e-9
-        return gated_assignment(t, k, cost, miss, len(self.id), len(xyz))
-
     def rigidity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((T, T) bool rigid partners, (T, T) mean distance, (T, T) its spread), units."""
         if self._rigidity is None or len(self._rigidity[0]) != len(self.id):
@@ -366,35 +351,8 @@ class Tracks3D:
         return kernels.rigidity(self.n_pair, self.sum_d, self.sum_d2, float(self.p.rigid_frames),
                                 self.p.rigid_mm * self.unit)
 
-    def _check_rigid(self, rows: np.ndarray, xyz: np.ndarray, cols: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
-        """Undo matches that break the track's distances to its rigid partners.
-
-        With every match of the frame in place, a track whose distances to its
-        matched rigid partners are more often off (by more than three spreads
-        plus ``rigid_tolerance_mm``) than right has taken another marker's
-        point; it is unmatched (the worst first), and the check runs again
-        without it. Each partner's vote weighs the inverse of its tolerance, so
-        a steady partner outweighs a loose one; a tie keeps the match.
-        """
-        if len(rows) < 2:
-            return rows, cols
-        rigid, mean, spread = self.rigidity()
-        keep = kernels.rigid_keep(rows.astype(np.int64), np.ascontiguousarray(xyz), rigid, mean,
-                                  spread, self.p.rigid_tolerance_mm * self.unit)
-        return rows[keep], cols[keep]
-
-    def _update(self, rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray,
-                areas: np.ndarray) -> None:
-        kernels.update_tracks(
-            rows.astype(np.int64), np.ascontiguousarray(xyz), n_cameras.astype(np.int64),
-            np.ascontiguousarray(areas), self.x, self.v, self.age,
-            self.seen_by, self.hits, self.evidence, self.area, self.offset, self.dt,
-            self.p.beta)
-
-    def _bury(self, unmatched: np.ndarray) -> None:
-        limit = max(1, round(self.p.coast_s / self.dt))
-        dead = unmatched & ((self.age > limit) | ~self.confirmed)
+    def _bury(self, dead: np.ndarray) -> None:
+        """Remove the tracks ``dead`` (T,) bool, remembering the confirmed ones' columns."""
         if not dead.any():
             return
         named = dead & (self.column >= 0)

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from openmocap.tracking.assignment import match_pairs
+
 _kernel = njit(cache=True, nogil=True, error_model="numpy")
 
 
@@ -132,8 +134,14 @@ def candidate_pairs(predicted: np.ndarray, gate: np.ndarray, xyz: np.ndarray, we
 def rigid_keep(rows: np.ndarray, xyz: np.ndarray, rigid: np.ndarray, mean: np.ndarray,
                spread: np.ndarray, tolerance: float) -> np.ndarray:
     """(n,) which matches (track ``rows``, points ``xyz`` (n, 3)) keep their distances to
-    their matched rigid partners more often than not (votes weighted by the inverse of
-    three spreads plus ``tolerance``); the worst is unmatched first, then the rest again."""
+    their matched rigid partners more often than not.
+
+    With every match of the frame in place, a track whose distances to its
+    matched rigid partners are more often off (by more than three spreads plus
+    ``tolerance``) than right has taken another marker's point: it is unmatched
+    (the worst first), and the check runs again without it. Each partner's vote
+    weighs the inverse of its tolerance, so a steady partner outweighs a loose
+    one; a tie keeps the match."""
     n = len(rows)
     weight = np.zeros((n, n))
     off = np.zeros((n, n), np.bool_)
@@ -214,6 +222,54 @@ def update_tracks(rows: np.ndarray, xyz: np.ndarray, n_cameras: np.ndarray, area
         for j in range(T):
             for d in range(3):
                 offset[i, j, d] = x[i, d] - x[j, d] if age[j] == 0 else np.nan
+
+
+@_kernel
+def associate_points(ids: np.ndarray, predicted: np.ndarray, gate: np.ndarray, miss: np.ndarray,
+                     xyz: np.ndarray, pois: np.ndarray, areas: np.ndarray,
+                     track_area: np.ndarray, merge_ratio: float, age: np.ndarray,
+                     confirmed: np.ndarray, rigid: np.ndarray, mean: np.ndarray,
+                     spread: np.ndarray, vote_tolerance: float, base: float, hold: int,
+                     weak_refind: float, extra: np.ndarray, rigid_tolerance: float,
+                     x: np.ndarray, v: np.ndarray, seen_by: np.ndarray, hits: np.ndarray,
+                     evidence: np.ndarray, offset: np.ndarray, dt: float, beta: float,
+                     coast_limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One frame's assignment of points to tracks, and the update (see
+    :meth:`Tracks3D.associate`), in one call: :func:`candidate_pairs`, the gated
+    assignment (a track left unmatched pays ``miss`` (T,)), :func:`rigid_keep`,
+    :func:`update_tracks` (in place). ``pois`` (K, C) are the points' POIs (-1: camera
+    unused). Returns ((K,) the id of the track each point went to, -1 for none; (K,)
+    each point's number of cameras; (T,) the tracks that die now -- unmatched and
+    tentative, or coasted longer than ``coast_limit`` frames; (K,) the points no track
+    took)."""
+    K, C = pois.shape
+    T = len(age)
+    n_cameras = np.zeros(K, np.int64)
+    for k in range(K):
+        for c in range(C):
+            if pois[k, c] >= 0:
+                n_cameras[k] += 1
+    rows = np.empty(0, np.int64)
+    cols = np.empty(0, np.int64)
+    if T > 0 and K > 0:
+        t, k, cost = candidate_pairs(predicted, gate, xyz, n_cameras <= 2, areas, track_area,
+                                     merge_ratio, age, confirmed, rigid, mean, spread,
+                                     vote_tolerance, base, hold, weak_refind, extra)
+        rows, cols = match_pairs(t, k, cost, miss, T, K)
+        if len(rows) >= 2:
+            keep = rigid_keep(rows, xyz[cols], rigid, mean, spread, rigid_tolerance)
+            rows, cols = rows[keep], cols[keep]
+    update_tracks(rows, xyz[cols], n_cameras[cols], areas[cols], x, v, age, seen_by, hits,
+                  evidence, track_area, offset, dt, beta)
+    matched = np.zeros(T, np.bool_)
+    track_of_point = np.full(K, -1, np.int64)
+    for a in range(len(rows)):
+        matched[rows[a]] = True
+        track_of_point[cols[a]] = ids[rows[a]]
+    dead = np.zeros(T, np.bool_)
+    for r in range(T):
+        dead[r] = not matched[r] and (age[r] > coast_limit or not confirmed[r])
+    return track_of_point, n_cameras, dead, track_of_point < 0
 
 
 @_kernel
