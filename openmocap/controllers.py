@@ -82,32 +82,57 @@ class FrameQueue:
 
     def put(self, item: object, abort: threading.Event) -> bool:
         """Append ``item``, waiting while the queue is full; False if ``abort`` was set."""
+        return self.put_many([item], abort)
+
+    def put_many(self, items: list, abort: threading.Event) -> bool:
+        """Append ``items`` in order (under one hold of the lock while there is room),
+        waiting while the queue is full; False if ``abort`` was set."""
         with self._cond:
-            while len(self._items) >= self.capacity:
-                self._producer_waits = True
-                while self._producer_waits:  # until get() or clear() lets it go
-                    if abort.is_set():
-                        return False
-                    self._cond.wait(0.1)
-            self._items.append(item)
-            if self._consumer_waits:
-                self._consumer_waits = False
-                self._cond.notify_all()
+            for item in items:
+                while len(self._items) >= self.capacity:
+                    self._producer_waits = True
+                    while self._producer_waits:  # until get() or clear() lets it go
+                        if abort.is_set():
+                            return False
+                        self._cond.wait(0.1)
+                self._items.append(item)
+                if self._consumer_waits:
+                    self._consumer_waits = False
+                    self._cond.notify_all()
         return True
 
     def get(self, abort: threading.Event) -> object:
         """The oldest item, waiting while there is none; None if ``abort`` was set."""
         with self._cond:
-            while not self._items:
-                if abort.is_set():
-                    return None
-                self._consumer_waits = True
-                self._cond.wait(0.1)
+            self._wait_for_items(abort)
+            if not self._items:
+                return None
             item = self._items.popleft()
             if self._producer_waits and len(self._items) <= self._low:
                 self._producer_waits = False
                 self._cond.notify_all()
             return item
+
+    def get_many(self, abort: threading.Event) -> list | None:
+        """Every item queued now, oldest first, waiting while there is none (so at least
+        one); None if ``abort`` was set."""
+        with self._cond:
+            self._wait_for_items(abort)
+            if not self._items:
+                return None
+            items = list(self._items)
+            self._items.clear()
+            if self._producer_waits:
+                self._producer_waits = False
+                self._cond.notify_all()
+            return items
+
+    def _wait_for_items(self, abort: threading.Event) -> None:
+        while not self._items:
+            if abort.is_set():
+                return
+            self._consumer_waits = True
+            self._cond.wait(0.1)
 
     def clear(self) -> None:
         """Drop every item (and let a waiting producer go on)."""
@@ -174,14 +199,15 @@ class VideoController(threading.Thread):
             t2 = clock()
             self.times.grab += t1 - t0
             self.times.detect += t2 - t1
+            views = []
             for frame, pois in zip(frames, found, strict=True):
-                t2 = clock()
                 tracked = None if self.tracking is None else self.tracking.step(pois)
-                self.times.track += clock() - t2
-                self.frames += 1
-                view = CameraView(frame.camera, frame.index, frame.timestamp, pois, tracked)
-                if not self.queue.put(view, signals.abort):
-                    return
+                views.append(CameraView(frame.camera, frame.index, frame.timestamp, pois,
+                                        tracked))
+            self.times.track += clock() - t2
+            self.frames += len(views)
+            if not self.queue.put_many(views, signals.abort):
+                return
             if len(frames) < batch:  # the source ended
                 return
 
@@ -231,8 +257,14 @@ class CaptureController(threading.Thread):
 
     def _loop(self) -> None:
         clock = time.perf_counter
+        # Each camera's views, taken from its queue all at once (one hold of its lock).
+        taken: list[deque] = [deque() for _ in self.videos]
         while True:
-            got = [v.queue.get(self.signals.abort) for v in self.videos]
+            got = []
+            for video, views in zip(self.videos, taken, strict=True):
+                if not views:
+                    views.extend(video.queue.get_many(self.signals.abort) or [None])
+                got.append(views.popleft())
             if any(view is None for view in got):
                 # One source ended (the take ends at the shortest camera): let the
                 # others stop and unblock them.

@@ -33,6 +33,25 @@ def test_every_item_arrives_in_order():
     assert received == list(range(2000))
 
 
+def test_batches_arrive_whole_and_in_order():
+    queue, abort = FrameQueue(4), threading.Event()
+    batches = [list(range(i, i + 7)) for i in range(0, 700, 7)]
+    producer = threading.Thread(target=lambda: [queue.put_many(b, abort) for b in batches])
+    producer.start()
+    received: list[int] = []
+    sizes = []
+    while len(received) < 700:
+        items = queue.get_many(abort)
+        assert items is not None and 1 <= len(items) <= 4  # never more than it holds
+        sizes.append(len(items))
+        received += items
+    producer.join(5)
+    assert received == list(range(700))
+    assert max(sizes) > 1
+    abort.set()
+    assert queue.get_many(abort) is None
+
+
 def test_a_full_queue_lets_its_producer_go_on_only_when_half_empty():
     queue, abort = FrameQueue(8), threading.Event()
     put = []
