@@ -323,11 +323,12 @@ class Tracks3D:
             hit = ids[pos] == track_ids
             out = np.full(len(track_ids), -1, np.int64)
             out[hit] = order[pos[hit]]
-        if self._alias:  # ids of tracks continued by others (rare): follow them
+        missing = np.flatnonzero((out < 0) & (track_ids >= 0)) if self._alias else []
+        if len(missing):  # ids of tracks continued by others (rare): follow them
             if order is None:
                 order = np.argsort(self.id)
                 ids = self.id[order]
-            for i in np.flatnonzero((out < 0) & (track_ids >= 0)).tolist():
+            for i in missing.tolist():
                 tid = self._resolve(int(track_ids[i]))
                 j = min(int(np.searchsorted(ids, tid)), len(ids) - 1)
                 if ids[j] == tid:
@@ -612,11 +613,9 @@ class Tracks3D:
                 matrix[0] = matrix[1] if block == self._block + 1 else 0.0
                 matrix[1] = 0.0
             self._block = block
-        seen = np.flatnonzero((self.age == 0) & self.confirmed)
-        if len(seen) < 2:
-            return
-        self._rigidity = None
-        kernels.accumulate_pairs(seen, self.x, self.n_pair, self.sum_d, self.sum_d2)
+        if kernels.accumulate_pairs(self.age, self.confirmed, self.x, self.n_pair, self.sum_d,
+                                    self.sum_d2):
+            self._rigidity = None
 
     # --- output -----------------------------------------------------------------------------
 

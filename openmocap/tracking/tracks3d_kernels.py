@@ -52,10 +52,14 @@ def rigidity(n_pair: np.ndarray, sum_d: np.ndarray, sum_d2: np.ndarray, rigid_fr
 
 
 @_kernel
-def accumulate_pairs(seen: np.ndarray, x: np.ndarray, n_pair: np.ndarray, sum_d: np.ndarray,
-                     sum_d2: np.ndarray) -> None:
-    """Add this frame's distance of every pair of tracks ``seen`` (rows) to the current
-    block's sums (``[1]`` of the (2, T, T) ones), in place."""
+def accumulate_pairs(age: np.ndarray, confirmed: np.ndarray, x: np.ndarray, n_pair: np.ndarray,
+                     sum_d: np.ndarray, sum_d2: np.ndarray) -> bool:
+    """Add this frame's distance of every pair of confirmed tracks seen this frame (``age``
+    0) to the current block's sums (``[1]`` of the (2, T, T) ones), in place. Returns
+    whether there were two such tracks (else nothing changed)."""
+    seen = np.flatnonzero((age == 0) & confirmed)
+    if len(seen) < 2:
+        return False
     for a in range(len(seen)):
         i = seen[a]
         for b in range(len(seen)):
@@ -65,6 +69,7 @@ def accumulate_pairs(seen: np.ndarray, x: np.ndarray, n_pair: np.ndarray, sum_d:
             n_pair[1, i, j] += 1.0
             sum_d[1, i, j] += d
             sum_d2[1, i, j] += d * d
+    return True
 
 
 @_kernel
