@@ -72,6 +72,7 @@ to the logarithm.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -263,8 +264,7 @@ class Correspondence:
         C = self.n_cameras
         if len(pixels) != C:
             raise ValueError(f"expected POIs of {C} cameras, got {len(pixels)}")
-        offset = np.zeros(C + 1, np.int64)
-        np.cumsum([len(p) for p in pixels], out=offset[1:])
+        offset = np.array([0, *itertools.accumulate(len(p) for p in pixels)], np.int64)
         xy = _packed(np.concatenate(pixels).reshape(-1, 2))
         if areas is None:
             area = np.full(len(xy), np.nan)
@@ -274,8 +274,10 @@ class Correspondence:
             seeds, gate, usual = self._no_priors
         else:
             seeds = _packed(np.reshape(priors, (-1, 3)))
-            gate = _packed(np.broadcast_to(np.asarray(
-                10.0 if prior_gate is None else prior_gate, dtype=np.float64), (len(seeds),)))
+            gate = prior_gate if isinstance(prior_gate, np.ndarray) and prior_gate.shape == (
+                len(seeds),) else np.broadcast_to(np.asarray(
+                    10.0 if prior_gate is None else prior_gate, np.float64), (len(seeds),))
+            gate = _packed(gate)
             if prior_area is None or not np.isfinite(merge_ratio):
                 usual = self._no_priors[2]
             else:
