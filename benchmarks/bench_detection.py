@@ -11,8 +11,10 @@ for scale, ``cv2.threshold`` + ``cv2.findNonZero`` and
 median (and the best) over rounds of the mean of a batch of calls, after
 warm-up, the candidates interleaved so that machine noise hits them alike; the
 ratios are to the threshold pass. Then the frames per second that 1, 2 and 4
-threads detect together (one thread per camera: on an idle machine the rate
-grows with the cores), and the centroid error on isolated rendered markers for
+threads detect together (one thread per camera), a frame per call and a batch per
+call (each call takes Python's lock back once; where handing it between threads
+costs more than the frame, per-frame calls from several threads are slower than
+from one), and the centroid error on isolated rendered markers for
 a few thresholds. ``--compile`` also times, in fresh interpreters, importing
 numba and the detector's first use (kernel compilation) with an empty and with
 a filled on-disk kernel cache.
@@ -34,6 +36,7 @@ import numpy as np
 
 from openmocap.settings import DetectionSettings
 from openmocap.synthetic.render import Clutter, isolated_markers_scene, render_markers
+from openmocap.tracking.base import DETECT_BATCH
 from openmocap.tracking.threshold import ThresholdDetector, _check_image, _detect, detect_blobs
 
 
@@ -101,30 +104,39 @@ def speed(rounds: int) -> None:
 def threads(frames_per_thread: int = 400) -> None:
     image = frames()["markers"]
     detector = ThresholdDetector()
-    print(f"\nthroughput, detect weighted on the 640x480 markers frame ({os.cpu_count()} cores):")
-    single = None
-    for count in (1, 2, 4):
-        rates = []
-        for _ in range(5):
-            barrier = threading.Barrier(count + 1)
+    batch = [image] * DETECT_BATCH
+    print(f"\nthroughput, detect weighted on the 640x480 markers frame ({os.cpu_count()} cores), "
+          f"a frame per call (detect) and {DETECT_BATCH} per call (detect_many, as a camera's "
+          "thread reads a take):")
+    for many in (False, True):
+        single = None
+        for count in (1, 2, 4):
+            rates = []
+            for _ in range(5):
+                barrier = threading.Barrier(count + 1)
 
-            def work(barrier: threading.Barrier = barrier) -> None:
+                def work(barrier: threading.Barrier = barrier, many: bool = many) -> None:
+                    barrier.wait()
+                    if many:
+                        for _ in range(frames_per_thread // DETECT_BATCH):
+                            detector.detect_many(batch)
+                    else:
+                        for _ in range(frames_per_thread):
+                            detector.detect(image)
+
+                workers = [threading.Thread(target=work) for _ in range(count)]
+                for worker in workers:
+                    worker.start()
                 barrier.wait()
-                for _ in range(frames_per_thread):
-                    detector.detect(image)
-
-            workers = [threading.Thread(target=work) for _ in range(count)]
-            for worker in workers:
-                worker.start()
-            barrier.wait()
-            start = time.perf_counter()
-            for worker in workers:
-                worker.join()
-            rates.append(count * frames_per_thread / (time.perf_counter() - start))
-        rate = float(np.median(rates))
-        single = single or rate
-        print(f"  {count} thread{'s' if count > 1 else ' '}: {rate:8.0f} frames/s "
-              f"(median of 5, best {max(rates):.0f}), {rate / single:4.2f} x one thread")
+                start = time.perf_counter()
+                for worker in workers:
+                    worker.join()
+                rates.append(count * frames_per_thread / (time.perf_counter() - start))
+            rate = float(np.median(rates))
+            single = single or rate
+            print(f"  {'detect_many' if many else 'detect     '} {count} thread"
+                  f"{'s' if count > 1 else ' '}: {rate:8.0f} frames/s (median of 5, best "
+                  f"{max(rates):.0f}), {rate / single:4.2f} x one thread")
 
 
 _FIRST_USE = """
