@@ -197,6 +197,9 @@ class VideoController(threading.Thread):
                 return
             found = self.detector.detect_many([frame.image for frame in frames])
             t2 = clock()
+            if len(found) != len(frames):
+                raise RuntimeError(f"{type(self.detector).__name__}.detect_many gave "
+                                   f"{len(found)} results for {len(frames)} frames")
             self.times.grab += t1 - t0
             self.times.detect += t2 - t1
             views = []

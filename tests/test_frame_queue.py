@@ -144,3 +144,24 @@ def test_a_take_is_detected_in_batches_and_a_live_camera_frame_by_frame(live: bo
     assert [view.pois.xy[:, 0].tolist() for view in views[:-1]] == [[i] for i in range(n)]
     assert detector.calls == ([1] * n if live else [DETECT_BATCH, DETECT_BATCH, 3])
     assert video.frames == n
+
+
+class _Short(ThresholdDetector):
+    """Drops the last frame's POIs once told to (not while its constructor compiles)."""
+
+    short = False
+
+    def detect_many(self, images: list[np.ndarray]) -> list[POIs]:
+        found = super().detect_many(images)
+        return found[:-1] if self.short else found
+
+
+def test_a_detector_that_drops_a_frame_stops_the_run_naming_itself():
+    signals, detector = Signals(), _Short()
+    detector.short = True
+    video = VideoController(_Frames(DETECT_BATCH, live=False), detector, signals)
+    video.start()
+    video.join(5)
+    assert signals.abort.is_set()
+    message = f"_Short.detect_many gave {DETECT_BATCH - 1} results for {DETECT_BATCH} frames"
+    assert message in str(video.error)
