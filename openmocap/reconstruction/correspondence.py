@@ -274,9 +274,9 @@ class Correspondence:
             seeds, gate, usual = self._no_priors
         else:
             seeds = _packed(np.reshape(priors, (-1, 3)))
-            gate = prior_gate if isinstance(prior_gate, np.ndarray) and prior_gate.shape == (
-                len(seeds),) else np.broadcast_to(np.asarray(
-                    10.0 if prior_gate is None else prior_gate, np.float64), (len(seeds),))
+            gate = np.asarray(10.0 if prior_gate is None else prior_gate, np.float64)
+            if gate.shape != (len(seeds),):
+                gate = np.broadcast_to(gate, (len(seeds),))
             gate = _packed(gate)
             if prior_area is None or not np.isfinite(merge_ratio):
                 usual = self._no_priors[2]

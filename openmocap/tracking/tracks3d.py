@@ -281,7 +281,7 @@ class Tracks3D:
         # partner's prediction over one frame is off by a few mm on a fast limb.
         extra = np.where(self.confirmed, 0.0, 3.0)
         miss = 9.0 + 6.0 * np.log(gate / 3.0) + extra + 1e-9
-        track_of_point, n_cameras, dead, free = kernels.associate_points(
+        track_of_point, n_cameras, dead = kernels.associate_points(
             self.id, self._predicted, gate, miss, points.xyz, points.pois,
             np.ascontiguousarray(areas, np.float64), self.area, self.p.merge_ratio, self.age,
             self.confirmed, rigid, mean, spread, (self.p.rigid_tolerance_mm + 5.0) * self.unit,
@@ -290,7 +290,7 @@ class Tracks3D:
             self.hits, self.evidence, self.offset, self.dt, self.p.beta,
             max(1, round(self.p.coast_s / self.dt)))
         self._bury(dead)
-        free = np.flatnonzero(free)
+        free = np.flatnonzero(track_of_point < 0)  # points no track took
         if len(free):
             track_of_point[free] = self._spawn(points.xyz[free], n_cameras[free], areas[free])
         return track_of_point

@@ -238,15 +238,14 @@ def associate_points(ids: np.ndarray, predicted: np.ndarray, gate: np.ndarray, m
                      weak_refind: float, extra: np.ndarray, rigid_tolerance: float,
                      x: np.ndarray, v: np.ndarray, seen_by: np.ndarray, hits: np.ndarray,
                      evidence: np.ndarray, offset: np.ndarray, dt: float, beta: float,
-                     coast_limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     coast_limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One frame's assignment of points to tracks, and the update (see
     :meth:`Tracks3D.associate`), in one call: :func:`candidate_pairs`, the gated
     assignment (a track left unmatched pays ``miss`` (T,)), :func:`rigid_keep`,
     :func:`update_tracks` (in place). ``pois`` (K, C) are the points' POIs (-1: camera
     unused). Returns ((K,) the id of the track each point went to, -1 for none; (K,)
     each point's number of cameras; (T,) the tracks that die now -- unmatched and
-    tentative, or coasted longer than ``coast_limit`` frames; (K,) the points no track
-    took)."""
+    tentative, or coasted longer than ``coast_limit`` frames)."""
     K, C = pois.shape
     T = len(age)
     n_cameras = np.zeros(K, np.int64)
@@ -274,7 +273,7 @@ def associate_points(ids: np.ndarray, predicted: np.ndarray, gate: np.ndarray, m
     dead = np.zeros(T, np.bool_)
     for r in range(T):
         dead[r] = not matched[r] and (age[r] > coast_limit or not confirmed[r])
-    return track_of_point, n_cameras, dead, track_of_point < 0
+    return track_of_point, n_cameras, dead
 
 
 @_kernel
