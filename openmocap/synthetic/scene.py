@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -71,12 +71,18 @@ def as_motion(motion: str | Path | Motion | MarkerTable | None) -> Motion:
 
 
 def prepare_motion(
-    motion: str | Path | Motion | MarkerTable | None, rate: float, n_frames: int | None = None
+    motion: str | Path | Motion | MarkerTable | None, rate: float, n_frames: int | None = None,
+    speed: float = 1.0,
 ) -> Motion:
-    """The motion resampled to ``rate`` Hz, without its nearly empty ends, cut to ``n_frames``."""
+    """The motion played ``speed`` times as fast, resampled to ``rate`` Hz, without its nearly
+    empty ends, cut to ``n_frames``."""
     source = as_motion(motion)
     if not (np.isfinite(rate) and rate > 0):
         raise InputError("rate", f"must be positive, got {rate}")
+    if not (np.isfinite(speed) and speed > 0):
+        raise InputError("speed", f"must be positive, got {speed}")
+    if speed != 1.0:
+        source = replace(source, table=replace(source.table, rate=source.rate * speed))
     if n_frames is not None and n_frames < 1:
         raise InputError("n_frames", f"must be at least 1, got {n_frames}")
     prepared = resample(trim_missing(source), rate)
@@ -214,6 +220,7 @@ def build_scene(
     clutter: bool = True,
     occlusion: bool = True,
     calibration: Calibration | None = None,
+    speed: float = 1.0,
 ) -> Scene:
     """Resample the motion, place a rig around it, add clutter, and work out every view.
 
@@ -222,7 +229,7 @@ def build_scene(
     """
     if calibration is None and (not isinstance(n_cameras, int | np.integer) or n_cameras < 1):
         raise InputError("n_cameras", f"must be a whole number of at least 1, got {n_cameras!r}")
-    prepared = prepare_motion(motion, rate, n_frames)
+    prepared = prepare_motion(motion, rate, n_frames, speed)
     if calibration is None:
         calibration = make_rig(int(n_cameras), prepared.xyz, seed,
                                marker_diameter=style.marker_diameter)

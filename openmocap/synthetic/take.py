@@ -83,6 +83,7 @@ def render_take(
     progress: Callable[[int, int], None] | None = None,
     overwrite: bool = False,
     calibration: Calibration | None = None,
+    speed: float = 1.0,
 ) -> Path:
     """Render a synthetic take into ``out_dir``.
 
@@ -103,6 +104,7 @@ def render_take(
     calibration : film with this rig instead of a ring placed around the
         motion (``n_cameras`` is then ignored); it is the take's
         ``calibration.toml``.
+    speed : play the motion this many times as fast (2: faster limbs, half the frames).
 
     Returns
     -------
@@ -119,7 +121,7 @@ def render_take(
     if out_dir.exists() and not overwrite and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise InputError(out_dir, "already exists and is not empty")
     scene = build_scene(motion, n_cameras, n_frames, rate, seed, style, clutter, occlusion,
-                        calibration)
+                        calibration, speed)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))
     try:
