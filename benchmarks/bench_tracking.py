@@ -7,11 +7,15 @@ noise of 0.05 px and a static glint per camera. Each frame's POIs go through the
 tracks-mode reconstructor (``TrackingReconstructor.reconstruct``: correspondence with the
 tracks' predictions as priors, assignment to tracks, births, identities), on one core.
 
-Prints, for 10, 25, 50 and 100 markers: the median and 90th percentile CPU time per frame
+Prints, for 10 to 110 markers: the median and 90th percentile CPU time per frame
 once tracking runs (the steady state; CPU time, since the machine is shared), the first
-frame's time (correspondence from scratch, no priors), the split between correspondence and
-tracking, and the cost per marker, so that the growth can be read off. Goal: <= 2 ms per
-frame for 8 cameras x 50 markers.
+frame's time (correspondence from scratch, no priors), the split between correspondence,
+tracking and naming, and the cost per marker, so that the growth can be read off. Every
+marker is labelled at frame 10 (as frame-0 labels would), so that the live naming
+(:class:`~openmocap.labels.naming.OnlineNamer`) has tracks to give names back to as the
+occlusions come and go; the last column is the offline naming pass of ``process``
+(:func:`~openmocap.labels.naming.name_table`) over the run's table, per frame. Goals: <= 1
+ms per frame for 8 cameras x 50 markers, correspondence + tracking + naming.
 
 Run: python benchmarks/bench_tracking.py [--frames 300] [--cameras 8]
 """
@@ -80,10 +84,20 @@ def run(n_markers: int, n_frames: int, n_cameras: int, rate: float = 100.0) -> d
     frames = frames_of_pois(rig, xyz)
     settings = Settings()
     rec = TrackingReconstructor(rig, settings.reconstruction)
-    rec.start(rate, settings.tracks)
+    labels = [f"L{k:03d}" for k in range(n_markers)]
+    rec.start(rate, settings.tracks, labels)
     names = [c.name for c in rig.cameras]
-    total, corr, cpu = [], [], []
+    total, corr, cpu, naming = [], [], [], []
     find = rec.correspondence.find
+    step = rec.namer.step
+
+    def timed_step(*args, **kwargs):
+        t0 = time.process_time()
+        out = step(*args, **kwargs)
+        naming.append(time.process_time() - t0)
+        return out
+
+    rec.namer.step = timed_step  # type: ignore[method-assign]
 
     def timed_find(*args, **kwargs):
         t0 = time.process_time()
@@ -92,25 +106,50 @@ def run(n_markers: int, n_frames: int, n_cameras: int, rate: float = 100.0) -> d
         return out
 
     rec.correspondence.find = timed_find  # type: ignore[method-assign]
+    table = []
     for f, pois in enumerate(frames):
         views = [CameraView(n, f, f / rate, p) for n, p in zip(names, pois, strict=True)]
         t0, c0 = time.perf_counter(), time.process_time()
         markers = rec.reconstruct(views)
         total.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        table.append((list(markers.names), markers.xyz.copy()))
+        if f == 10:  # the labels: every confirmed track takes one
+            tracks = rec.tracks
+            ids = tracks.id[tracks.confirmed & (tracks.column >= 0)]
+            tracks.label(ids, labels[:len(ids)])
     total, corr, cpu = np.array(total), np.array(corr), np.array(cpu)
+    naming = np.array(naming)
     steady = slice(20, None)
     seen = np.isfinite(markers.xyz).all(axis=1).sum()
+    offline = _offline_naming(table, labels, rate)
     return {
         "first": cpu[0],
         "wall": float(np.median(total[steady])),
         "median": float(np.median(cpu[steady])),
         "p90": float(np.percentile(cpu[steady], 90)),
         "corr": float(np.median(corr[steady])),
-        "track": float(np.median(cpu[steady] - corr[steady])),
+        "track": float(np.median(cpu[steady] - corr[steady] - naming[steady])),
+        "naming": float(np.median(naming[steady])),
+        "offline": offline,
         "columns": len(markers.names),
         "seen": int(seen),
     }
+
+
+def _offline_naming(table: list[tuple[list[str], np.ndarray]], labels: list[str],
+                    rate: float) -> float:
+    """CPU seconds per frame of ``process``'s naming pass over the run's columns."""
+    from openmocap.labels.naming import name_table
+
+    names = table[-1][0]
+    xyz = np.full((len(table), len(names), 3), np.nan)
+    for f, (_, x) in enumerate(table):
+        xyz[f, :len(x)] = x
+    seeds = {j: n for j, n in enumerate(names) if n in set(labels)}
+    t0 = time.process_time()
+    name_table(xyz, seeds, rate=rate, unnamed_names=names)
+    return (time.process_time() - t0) / len(table)
 
 
 def main() -> None:
@@ -124,21 +163,24 @@ def main() -> None:
     print(f"{args.cameras} cameras, {args.frames} frames at 100 Hz, one core; CPU time per "
           f"frame (the wall time, on a shared machine, beside it)")
     print(f"{'markers':>8} {'median':>9} {'p90':>9} {'corr.':>9} {'tracking':>9} "
-          f"{'per marker':>11} {'first frame':>12} {'wall':>9} {'columns':>8}")
+          f"{'naming':>9} {'per marker':>11} {'first frame':>12} {'wall':>9} {'columns':>8} "
+          f"{'offline naming':>15}")
     results = {}
-    for m in (10, 25, 50, 100):
+    for m in (10, 25, 50, 80, 110):
         r = run(m, args.frames, args.cameras)
         results[m] = r
         print(f"{m:>8} {1e3 * r['median']:>7.2f}ms {1e3 * r['p90']:>7.2f}ms "
               f"{1e3 * r['corr']:>7.2f}ms {1e3 * r['track']:>7.2f}ms "
+              f"{1e3 * r['naming']:>7.3f}ms "
               f"{1e6 * r['median'] / m:>9.1f}us {1e3 * r['first']:>10.1f}ms "
-              f"{1e3 * r['wall']:>7.2f}ms {r['columns']:>8}")
-    growth = results[100]["median"] / results[10]["median"]
-    print(f"growth 10 -> 100 markers: x{growth:.1f} for x10 markers "
-          f"(linear would be x10, quadratic x100)")
+              f"{1e3 * r['wall']:>7.2f}ms {r['columns']:>8} {1e3 * r['offline']:>12.2f}ms")
+    growth = results[110]["median"] / results[10]["median"]
+    print(f"growth 10 -> 110 markers: x{growth:.1f} for x11 markers "
+          f"(linear would be x11, quadratic x121)")
     goal = results[50]["median"]
-    print(f"8 cameras x 50 markers: {1e3 * goal:.2f} ms per frame (goal <= 2 ms): "
-          f"{'met' if goal <= 2e-3 else 'NOT met'}")
+    print(f"8 cameras x 50 markers, correspondence + tracking + naming: {1e3 * goal:.2f} ms per "
+          f"frame (goal <= 1 ms): {'met' if goal <= 1e-3 else 'NOT met'}; naming alone "
+          f"{1e3 * results[50]['naming']:.3f} ms")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ SLOW_START_S = 5.0
 
 COMMAND_MODULES: tuple[str, ...] = (
     "openmocap.capture_command", "openmocap.calibration.command", "openmocap.batch_command",
+    "openmocap.labels.model_command",
 )
 """Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
 ``func`` (taking the parsed arguments, returning an exit status) as a default."""
@@ -64,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--motion", type=Path, default=None,
                         help="BVH, C3D or TRC motion (default: the packaged CMU walk)")
     render.add_argument("--seed", type=int, default=0, help="random seed for the rig and noise")
+    render.add_argument("--speed", type=float, default=1.0,
+                        help="play the motion this many times as fast (default 1)")
     render.add_argument("--no-clutter", action="store_true", help="no reflections or hot pixels")
     render.add_argument("--no-occlusion", action="store_true", help="markers never hidden")
     render.add_argument("--force", action="store_true", help="replace OUT if it exists")
@@ -100,6 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     process.add_argument("--fill-gaps", type=int, default=None, metavar="N",
                          help="fill gaps of up to N frames (rigid, pattern or spline fill); "
                          "the filled ones are listed in OUTPUT.filled.csv")
+    process.add_argument("--model", type=Path, default=None,
+                         help="marker-set model (`openmocap model learn`) that names the "
+                         "markers, with or without labels")
+    process.add_argument("--unnamed", choices=["keep", "drop"], default="keep",
+                         help="markers no label or model names: keep as M001... (default) "
+                         "or leave out")
     _settings_arguments(process)
     process.add_argument("--quiet", action="store_true", help="no progress output")
     process.set_defaults(func=_process)
@@ -187,6 +196,7 @@ def _render(args: argparse.Namespace) -> int:
         occlusion=not args.no_occlusion,
         progress=progress,
         overwrite=args.force,
+        speed=args.speed,
     )
     if progress is not None:
         progress.close()
@@ -220,6 +230,8 @@ def _process(args: argparse.Namespace) -> int:
             template_frame=args.template_frame,
             fill_gaps=args.fill_gaps,
             use_labels=not args.no_labels,
+            model=args.model,
+            unnamed=args.unnamed,
         )
     finally:
         if progress is not None:

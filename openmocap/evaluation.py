@@ -207,3 +207,74 @@ def evaluate_tracks(
     covered = (gap <= near_mm).any(axis=1) if gap.shape[1] else np.zeros(seen2.shape, bool)
     return TrackEvaluation(list(table.names), [str(x) for x in truth["names"]], nearest,
                            distance, seen2, covered, ghost_mm, near_mm)
+
+
+@dataclass
+class NamingScore:
+    """How well the output's names follow the true markers (issue "Names that stick").
+
+    A true marker-frame seen by two or more cameras is *named* when the output column of
+    its own name has a sample within ``near_mm`` of it; an output sample is *wrong* when its
+    column carries a true marker's name but the sample lies nearer another true marker, or
+    farther than ``near_mm`` from its own.
+    """
+
+    names: list[str]
+    """The output's columns."""
+    true_names: list[str]
+    seen2: int
+    named: int
+    samples: int
+    """Output samples in columns that carry a true marker's name."""
+    wrong: int
+
+    @property
+    def coverage(self) -> float:
+        return self.named / self.seen2 if self.seen2 else float("nan")
+
+    @property
+    def wrong_fraction(self) -> float:
+        return self.wrong / self.samples if self.samples else 0.0
+
+    def summary(self) -> str:
+        return (f"named {100 * self.coverage:.2f} % of the {self.seen2} marker-frames seen by "
+                f"2+ cameras, {100 * self.wrong_fraction:.3f} % of {self.samples} named "
+                f"samples wrong, {len(self.names)} columns for {len(self.true_names)} markers")
+
+
+def score_naming(take: str | Path, output: str | Path, near_mm: float = 20.0) -> NamingScore:
+    """Score the names of a file written for a rendered ``take`` (see :class:`NamingScore`)."""
+    from openmocap.output.trc import read_trc
+
+    truth = load_truth(take)
+    table = read_trc(output)
+    return score_naming_arrays([str(n) for n in truth["names"]], truth["xyz"], truth["visible"],
+                               list(table.names), table.xyz, near_mm)
+
+
+def score_naming_arrays(true_names: list[str], true_xyz: np.ndarray, visible: np.ndarray,
+                        names: list[str], xyz: np.ndarray, near_mm: float = 20.0
+                        ) -> NamingScore:
+    """:func:`score_naming` on arrays: the truth's ``true_xyz`` (F, M, 3) mm and ``visible``
+    (C, F, M), the output's ``names`` and ``xyz`` (F', n, 3) mm."""
+    n = min(len(xyz), true_xyz.shape[0])
+    true_xyz = true_xyz[:n]
+    seen2 = visible[:, :n].sum(axis=0) >= 2  # (F, M)
+    index = {name: m for m, name in enumerate(true_names)}
+    named = np.zeros(seen2.shape, bool)
+    samples = wrong = 0
+    for j, name in enumerate(names):
+        m = index.get(name)
+        if m is None:
+            continue
+        est = xyz[:n, j]
+        has = np.isfinite(est).all(axis=1)
+        own = np.linalg.norm(est - true_xyz[:, m], axis=1)
+        named[:, m] |= has & (own <= near_mm)
+        to_all = np.linalg.norm(est[:, None, :] - true_xyz, axis=2)
+        to_all = np.where(np.isnan(to_all), np.inf, to_all)
+        nearest = np.argmin(to_all, axis=1)
+        samples += int(has.sum())
+        wrong += int((has & ((nearest != m) | ~(own <= near_mm))).sum())
+    return NamingScore(list(names), true_names, int(seen2.sum()),
+                       int((named & seen2).sum()), samples, wrong)

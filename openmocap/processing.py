@@ -21,6 +21,7 @@ from openmocap.errors import InputError
 from openmocap.labels.labels_file import Labels, label_names, read_labels
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
+from openmocap.reconstruction.tracking import TrackingReconstructor
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
 from openmocap.take import Take, open_take
@@ -115,6 +116,8 @@ def process_take(
     template_frame: int | None = None,
     fill_gaps: int | None = None,
     use_labels: bool = True,
+    model: str | Path | None = None,
+    unnamed: str = "keep",
 ) -> ProcessResult:
     """Detect, track and reconstruct a take; write its markers.
 
@@ -130,6 +133,10 @@ def process_take(
     ``OUTPUT.filled.csv``. Either makes processing offline: the take's
     markers are kept in memory and written at the end. ``use_labels=False``
     ignores the take's ``labels.toml`` (tracks mode: every marker unlabelled).
+    In tracks mode with labels or a marker-set ``model`` (``--model``, see
+    :mod:`~openmocap.labels.model`), a second pass names the tracks from the model
+    (:func:`~openmocap.labels.naming.name_table`): one column per named marker over the
+    whole take; ``unnamed="drop"`` leaves the markers it cannot name out.
     Bad input raises :class:`InputError` and leaves no
     output file.
     """
@@ -149,13 +156,24 @@ def process_take(
         labeller_template = load_template(template, template_frame)
     if fill_gaps is not None and fill_gaps < 1:
         raise InputError("--fill-gaps", f"must be at least 1 frame, got {fill_gaps}")
+    if unnamed not in ("keep", "drop"):
+        raise InputError("--unnamed", f"must be keep or drop, got {unnamed!r}")
+    marker_model = None
+    if model is not None:
+        if not tracks_mode:
+            raise InputError("--model", "needs reconstruction.mode = \"tracks\"")
+        from openmocap.labels.model import load_model
+
+        marker_model = load_model(model)
+    naming = tracks_mode and (bool(clicks) or marker_model is not None)
     writer_class = load_class("writer", fmt, "--format")
     output = Path(output) if output else default_output(take.path, writer_class.suffix)
     if not output.parent.is_dir():
         raise InputError(output, "output folder does not exist")
     cameras = [PlaybackCamera(take, name, n_frames) for name in take.cameras]
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
-    offline = labeller_template is not None or fill_gaps is not None
+    core.name_online = False
+    offline = labeller_template is not None or fill_gaps is not None or naming
     total = len(cameras[0])
     callback = None if on_frame is None else (lambda i, markers, views: on_frame(i + 1, total))
     if not offline:
@@ -166,13 +184,19 @@ def process_take(
         return ProcessResult(output, summary, len(cameras), decode,
                              mean_residual=residuals.mean)
     collector = _Collector(output, core.names, take.rate, rig.units)
+    core.marker_model = marker_model
+    core.keep_tentative = naming
     summary = core.run([collector], callback)
     names, xyz, residual = collector.table()
+    seen_by = collector.cameras(len(rig))
+    if naming and isinstance(core.reconstructor, TrackingReconstructor):
+        core.reconstructor.backfill(xyz, residual, seen_by)
     decode = sum(c.decode_seconds for c in cameras)
     return write_markers(
         names, xyz, residual, output, summary, len(cameras), decode, fmt=fmt, rate=take.rate,
         units=rig.units, n_cameras=len(rig), labelled=set(label_names(clicks)),
-        skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps)
+        skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps,
+        naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by)
 
 
 def write_markers(
@@ -192,18 +216,29 @@ def write_markers(
     skeleton: Skeleton | None = None,
     template=None,
     fill_gaps: int | None = None,
+    naming: tuple | None = None,
+    unnamed: str = "keep",
+    seen_by: np.ndarray | None = None,
 ) -> ProcessResult:
     """The offline end of :func:`process_take`: name from ``template``, fill gaps, write.
 
     ``names`` and ``xyz`` (F, n, 3), ``residual`` (F, n) px are a whole take's
     markers (NaN where missing), ``labelled`` the names that came from labels
-    (a template leaves them alone), ``n_cameras`` the rig's cameras.
+    (a template leaves them alone), ``n_cameras`` the rig's cameras. ``naming`` is
+    ``(model or None, its path)``: name the tracks from the labels and the model
+    (``unnamed``: keep or drop what neither names). ``seen_by`` (F, n, C) bool: the
+    cameras that saw each sample (None: not known).
     """
     labeller_template = template
     warnings: list[str] = []
+    if seen_by is None:
+        seen_by = np.zeros(xyz.shape[:2] + (n_cameras,), bool)
     if labeller_template is not None:
-        names, xyz, residual = _name_from_template(
-            names, xyz, residual, labelled, labeller_template, warnings)
+        names, xyz, residual, seen_by = _name_from_template(
+            names, xyz, residual, seen_by, labelled, labeller_template, warnings)
+    if naming is not None:
+        names, xyz, residual, seen_by = _name_from_model(
+            names, xyz, residual, seen_by, labelled, naming, unnamed, rate, units, warnings)
     mask = np.zeros(xyz.shape[:2], bool)
     gaps = []
     if fill_gaps is not None:
@@ -217,10 +252,8 @@ def write_markers(
     flags = "filled" in inspect.signature(writer.write).parameters
     sidecar = None
     try:
-        n_cams = n_cameras
         for f in range(len(xyz)):
-            markers = Markers3D(list(names), xyz[f], residual[f],
-                                np.zeros((len(names), n_cams), bool))
+            markers = Markers3D(list(names), xyz[f], residual[f], seen_by[f])
             if flags:
                 writer.write(markers, filled=mask[f])
             else:
@@ -241,6 +274,55 @@ def write_markers(
     measured = np.isfinite(residual) & ~mask
     mean = float(residual[measured].mean()) if measured.any() else float("nan")
     return ProcessResult(output, summary, cameras, decode_seconds, warnings, sidecar, mean)
+
+
+MIN_MODEL_FIT = 0.25
+"""A model of which fewer of the markers are found in a take is another marker set's."""
+
+
+def _name_from_model(names: list[str], xyz: np.ndarray, residual: np.ndarray,
+                     cameras: np.ndarray, labelled: set[str], naming: tuple, unnamed: str,
+                     rate: float, units: str, warnings: list[str]
+                     ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """The second pass of ``process``: one column per named marker (see :func:`process_take`)."""
+    from openmocap.labels.naming import name_table
+    from openmocap.reconstruction.tracking import MM_PER_UNIT
+
+    model, source = naming
+    mm = MM_PER_UNIT.get(units, 1.0)
+    seeds = {j: n for j, n in enumerate(names) if n in labelled}
+    guessed = model is not None and not seeds
+    if guessed:
+        seeds = _seeds_from_model(model, xyz * mm, warnings)
+    result = name_table(xyz * mm, seeds, model, rate=rate, unnamed_names=names,
+                        keep_unnamed=unnamed == "keep", trust_seeds=not guessed)
+    if model is not None:
+        found = len(model) - len([n for n in result.missing if n in model.index])
+        if found < max(3, MIN_MODEL_FIT * len(model)):
+            raise InputError(source, f"only {found} of the model's {len(model)} markers fit "
+                             "the take (is it another marker set's model?)")
+    if result.missing:
+        warnings.append(f"never found: {', '.join(result.missing)}")
+    src = result.source
+    picked = np.take_along_axis(residual, np.maximum(src, 0), axis=1)
+    cams = np.take_along_axis(cameras, np.maximum(src, 0)[..., None], axis=1) & (src >= 0)[
+        ..., None]
+    return result.names, result.xyz / mm, np.where(src >= 0, picked, np.nan), cams
+
+
+def _seeds_from_model(model, xyz: np.ndarray, warnings: list[str]) -> dict[int, str]:
+    """No labels: name whole tracks by matching the model's reference pose (a template)."""
+    from openmocap.labels.template import Template, label_table
+
+    posed = np.isfinite(model.pose).all(axis=1)
+    if posed.sum() < 4:
+        return {}
+    template = Template([n for n, p in zip(model.names, posed, strict=True) if p],
+                        model.pose[posed], "model")
+    found = label_table(xyz, template)
+    if found.handedness < 0:
+        warnings.append("the model's names may have come out mirrored (left for right)")
+    return {j: n for j, n in enumerate(found.names) if n is not None}
 
 
 @dataclass
@@ -265,6 +347,9 @@ class TakeChunk:
     """Names that came from the labels (only a chunk at frame 0 has them)."""
     born: np.ndarray
     """(n,) the chunk's frame (from 0) at which each column appeared."""
+    fill: tuple[np.ndarray, ...] | None = None
+    """The points of tracks before they had a column, for the stitched take (see
+    :attr:`openmocap.reconstruction.stitch.Chunk.fill`)."""
 
 
 def take_frames(take_path: str | Path, rate: float | None = None) -> int:
@@ -301,17 +386,23 @@ def process_chunk(
         raise ValueError(f"frames [{start}, {stop}) are not a range")
     rig, clicks, calibration_path, labels_path = _inputs(
         take, calibration, labels, settings, use_labels, allowed_names)
+    naming = bool(clicks)
     if start > 0:
         clicks = {}
     cameras = [_RangeCamera(take, name, start, stop) for name in take.cameras]
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path), start)
+    core.name_online = False
+    core.keep_tentative = naming
     collector = _Collector(take.path, core.names, take.rate, rig.units)
     summary = core.run([collector])
     names, xyz, residual = collector.table()
+    fill = None
+    if naming and isinstance(core.reconstructor, TrackingReconstructor):
+        fill = core.reconstructor.tentative()
     decode = sum(c.decode_seconds for c in cameras)
     return TakeChunk(start, start + len(xyz), names, xyz, residual, summary, len(cameras),
                      decode, take.rate, rig.units, len(rig), label_names(clicks),
-                     collector.born())
+                     collector.born(), fill)
 
 
 class _RangeCamera(PlaybackCamera):
@@ -346,7 +437,8 @@ class _Collector(MarkerWriter):
         if markers.names[: len(self.names)] != self.names:
             raise ValueError("markers.names differ from the writer's names")
         self.names = list(markers.names)
-        self.frames.append((len(self.names), markers.xyz.copy(), markers.residual.copy()))
+        self.frames.append((len(self.names), markers.xyz.copy(), markers.residual.copy(),
+                            markers.cameras.copy()))
 
     def close(self) -> None:
         pass
@@ -356,7 +448,7 @@ class _Collector(MarkerWriter):
 
     def born(self) -> np.ndarray:
         """(n,) the first frame each name was written in."""
-        counts = np.array([k for k, _, _ in self.frames], np.int64)
+        counts = np.array([k for k, _, _, _ in self.frames], np.int64)
         return np.searchsorted(counts, np.arange(len(self.names)), side="right")
 
     def table(self) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -364,9 +456,17 @@ class _Collector(MarkerWriter):
         n = len(self.names)
         xyz = np.full((len(self.frames), n, 3), np.nan)
         residual = np.full((len(self.frames), n), np.nan)
-        for f, (k, x, r) in enumerate(self.frames):
+        for f, (k, x, r, _) in enumerate(self.frames):
             xyz[f, :k], residual[f, :k] = x, r
         return list(self.names), xyz, residual
+
+    def cameras(self, n_cameras: int) -> np.ndarray:
+        """(F, n, C) bool, the cameras that saw each sample."""
+        out = np.zeros((len(self.frames), len(self.names), n_cameras), bool)
+        for f, (k, _, _, c) in enumerate(self.frames):
+            if c.size:
+                out[f, :k] = c
+        return out
 
 
 class _ResidualMean(MarkerWriter):
@@ -395,8 +495,8 @@ class _ResidualMean(MarkerWriter):
 
 
 def _name_from_template(names: list[str], xyz: np.ndarray, residual: np.ndarray,
-                        labelled: set[str], template, warnings: list[str]
-                        ) -> tuple[list[str], np.ndarray, np.ndarray]:
+                        cameras: np.ndarray, labelled: set[str], template, warnings: list[str]
+                        ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
     """Columns renamed from the template (labels from a labels file are kept); columns given
     the same name (one marker's track before and after an occlusion) become one; unnamed
     columns are numbered ``M001``... again in order of first appearance."""
@@ -427,6 +527,7 @@ def _name_from_template(names: list[str], xyz: np.ndarray, residual: np.ndarray,
     out_names = order + [f"M{k + 1:03d}" for k in range(len(unnamed))]
     out = np.full((len(xyz), len(out_names), 3), np.nan)
     res = np.full((len(xyz), len(out_names)), np.nan)
+    cams = np.zeros((len(xyz), len(out_names), cameras.shape[2]), bool)
     targets = [(j, column[names[j]] if names[j] in labelled else column[found.names[j]])
                for j in range(len(names)) if names[j] in labelled or found.names[j] is not None]
     targets += [(j, len(order) + k) for k, j in enumerate(unnamed)]
@@ -434,4 +535,5 @@ def _name_from_template(names: list[str], xyz: np.ndarray, residual: np.ndarray,
         take = seen[:, j] & ~np.isfinite(out[:, c]).all(axis=1)
         out[take, c] = xyz[take, j]
         res[take, c] = residual[take, j]
-    return out_names, out, res
+        cams[take, c] = cameras[take, j]
+    return out_names, out, res, cams

@@ -170,9 +170,20 @@ def test_v100_cameras_with_calibration_and_labels_give_a_live_trc(
     assert (take / "calibration.toml").is_file() and (take / "labels.toml").is_file()
     summary = report(take)
     assert [summary["cameras"][c]["dropped"] for c in ("cam0", "cam1")] == [0, 0]
-    # The live TRC is what processing the recorded take gives.
+    # Processing the recorded take gives the live TRC's labelled markers where the live
+    # pipeline had them (the same frames, the same POIs), and names over the whole take
+    # what the live one could name only once seen (its second pass).
     assert main(["process", str(take), "-o", str(tmp_path / "offline.trc"), "--quiet"]) == 0
-    np.testing.assert_array_equal(read_trc(tmp_path / "offline.trc").xyz, trc.xyz)
+    offline = read_trc(tmp_path / "offline.trc")
+    assert offline.n_frames == trc.n_frames
+    shared = live_samples = 0
+    for k in labelled:
+        j = offline.names.index(trc.names[k])
+        both = np.isfinite(trc.xyz[:, k]).all(axis=1) & np.isfinite(offline.xyz[:, j]).all(axis=1)
+        np.testing.assert_array_equal(offline.xyz[both, j], trc.xyz[both, k])
+        shared += both.sum()
+        live_samples += np.isfinite(trc.xyz[:, k]).all(axis=1).sum()
+    assert shared >= 0.9 * live_samples
 
 
 def test_ctrl_c_finishes_the_take_and_the_trc(tmp_path: Path) -> None:

@@ -33,6 +33,11 @@ class Chunk:
     """(F, n) reprojection error, px."""
     born: np.ndarray
     """(n,) the chunk's frame (from 0) each column appeared at."""
+    fill: tuple[np.ndarray, ...] | None = None
+    """Samples to write where the columns have none: the points of tracks before they had
+    a column, as :meth:`~openmocap.reconstruction.tracking.TrackingReconstructor.tentative`
+    gives them (frames from 0, columns, positions, residuals, cameras, the frame each track
+    got its column)."""
 
     @property
     def stop(self) -> int:
@@ -144,6 +149,18 @@ def stitch(chunks: list[Chunk], reserved: list[str] | tuple[str, ...] = ()) -> S
         keep = mapping >= 0
         xyz[rows, mapping[keep]] = chunk.xyz[own - chunk.start:, keep]
         residual[rows, mapping[keep]] = chunk.residual[own - chunk.start:, keep]
+    for chunk, mapping, own in zip(chunks, maps, owned, strict=True):
+        if chunk.fill is None:
+            continue
+        f, c, points, res, _, confirmed = chunk.fill
+        at = f + chunk.start - first.start
+        # A track's samples belong to the chunk it got its column in (within the frames the
+        # chunk gives): the same event as in the whole take.
+        take = (confirmed + chunk.start >= own) & (mapping[c] >= 0)
+        at, col, points, res = at[take], mapping[c[take]], points[take], res[take]
+        empty = ~np.isfinite(xyz[at, col]).all(axis=1)
+        xyz[at[empty], col[empty]] = points[empty]
+        residual[at[empty], col[empty]] = res[empty]
     return Stitched(names, xyz, residual, seams)
 
 
