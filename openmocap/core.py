@@ -21,6 +21,7 @@ from openmocap.controllers import (
 )
 from openmocap.errors import InputError
 from openmocap.labels.labels_file import Labels, label_names
+from openmocap.labels.model import MarkerModel
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.reconstruction.base import Reconstructor
@@ -95,6 +96,15 @@ class Core:
             "reconstructor", reconstructor, "plugins.reconstructor"
         )
         self.reconstructor: Reconstructor | None = None
+        self.marker_model: MarkerModel | None = None
+        """A marker-set model each run gives its reconstructor (as ``marker_model``), to name
+        the tracks by (the session's, learned live or loaded); None gives none."""
+        self.keep_tentative = False
+        self.name_online = True
+        """Live runs name tracks from the marker set as they come; ``process`` names the
+        whole take afterwards instead."""
+        """Offline runs: the tracks reconstructor keeps what it needs to
+        :meth:`~openmocap.reconstruction.tracking.TrackingReconstructor.backfill`."""
         self.signals = Signals()
         self.capture: CaptureController | None = None
         self.videos: list[VideoController] = []
@@ -143,10 +153,14 @@ class Core:
         self.signals = Signals()
         settings = self.settings
         reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
+        if self.marker_model is not None:
+            reconstructor.marker_model = self.marker_model
         self.reconstructor = reconstructor
         if self.tracks_mode:
             tracking = None
             if isinstance(reconstructor, TrackingReconstructor):
+                reconstructor.keep_tentative = self.keep_tentative
+                reconstructor.name_online = self.name_online
                 width, height = self.cameras[0].size
                 reconstructor.start(
                     self.rate, settings.tracks, self.names, self.labels,

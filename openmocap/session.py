@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import threading
 import time
 from collections import deque
@@ -42,6 +43,7 @@ import numpy as np
 from openmocap.calibration.camera import Calibration
 from openmocap.cameras.base import Camera
 from openmocap.errors import InputError
+from openmocap.labels.model import MarkerModel, load_model
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
@@ -70,6 +72,11 @@ WARM_UP_FRAMES = 60
 :meth:`Session._warm_up`)."""
 WAIT_S = 10.0
 """Longest a request waits for the worker before giving up."""
+AUTO_NAME = re.compile(r"M\d{3,}")
+"""The names the 3D tracker gives the tracks no label names (``M001``, ``M002``, ...)."""
+LEARN_EVERY = 5
+"""The session's marker model learns from every this many frames (see :meth:`Session.
+marker_model`)."""
 
 
 @dataclass
@@ -433,6 +440,10 @@ class Session:
         self._bones_cache: tuple[tuple[int, tuple[str, ...]], list[tuple[int, int]]] | None = None
         self._preparing: str | None = None
         self.warm_up = warm_up
+        self._model_lock = threading.Lock()
+        self._marker_model = MarkerModel([])
+        self._model_source = "learned live"
+        self._learn_count = 0
         if labels:
             self._set_labels(labels)
 
@@ -681,6 +692,82 @@ class Session:
         self._order = [n for n in order if n != PLACEHOLDER]
 
     # ----------------------------------------------------------------------------------------
+    # The marker model
+
+    @property
+    def marker_model(self) -> MarkerModel:
+        """The distances between the named markers (:class:`~openmocap.labels.model.
+        MarkerModel`): learned live from every :data:`LEARN_EVERY`-th frame's named markers,
+        or loaded (and learning on). The reconstructor is given it, to name tracks by."""
+        return self._marker_model
+
+    @marker_model.setter
+    def marker_model(self, model: MarkerModel) -> None:
+        self.set_marker_model(model)
+
+    @property
+    def marker_model_source(self) -> str:
+        """Where :attr:`marker_model` came from: a file, or ``"learned live"``."""
+        return self._model_source
+
+    @property
+    def reconstructor(self) -> Any:
+        """The running core's reconstructor (None between core runs)."""
+        core = self._core
+        return None if core is None else core.reconstructor
+
+    def set_marker_model(self, model: MarkerModel, source: str = "learned live") -> None:
+        """Use ``model`` from now on (it learns on from the live frames), and give it to the
+        reconstructor, now and at every core run."""
+        with self._model_lock:
+            self._marker_model = model
+            self._model_source = source
+        core = self._core
+        if core is not None:
+            core.marker_model = model
+            if core.reconstructor is not None:
+                core.reconstructor.marker_model = model
+
+    def save_marker_model(self, path: str | Path) -> MarkerModel:
+        """Write what the marker model knows (a TOML file, see
+        :meth:`~openmocap.labels.model.MarkerModel.save`); returns the copy written."""
+        with self._model_lock:
+            model = self._marker_model
+            copy = model.reindexed(model.names)
+        if copy.frames == 0:
+            raise InputError(path, "the marker model has learned nothing yet (it learns from "
+                             "the named markers of the live frames)")
+        try:
+            copy.save(path)
+        except OSError as err:
+            raise InputError(path, f"cannot write: {err.strerror or err}") from None
+        return copy
+
+    def load_marker_model(self, path: str | Path) -> MarkerModel:
+        """Replace the marker model with a file's (see :meth:`set_marker_model`)."""
+        try:
+            model = load_model(path)
+        except OSError as err:
+            raise InputError(path, f"cannot read: {err.strerror or err}") from None
+        except (AttributeError, TypeError, ValueError, KeyError) as err:
+            raise InputError(path, f"not a marker model ({err})") from None
+        self.set_marker_model(model, str(path))
+        return model
+
+    def _learn(self, markers: Markers3D) -> None:
+        """Teach the marker model the distances between the named markers of a frame."""
+        known = set(self._order) | set(self.names)
+        ok = np.isfinite(markers.xyz).all(axis=1)
+        rows = [i for i, (n, k) in enumerate(zip(markers.names, ok, strict=True))
+                if k and n != PLACEHOLDER and (not AUTO_NAME.fullmatch(n) or n in known)]
+        if len(rows) < 2:
+            return
+        names = [markers.names[i] for i in rows]
+        xyz = markers.xyz[rows] * _MM_PER_UNIT.get(self.calibration.units, 1.0)
+        with self._model_lock:
+            self._marker_model.update(names, xyz)
+
+    # ----------------------------------------------------------------------------------------
     # Settings and calibration
 
     def set_setting(self, section: str, key: str, value: Any) -> None:
@@ -900,6 +987,24 @@ class Session:
         bones = self._bones(shown.names) if shown is not None else []
         return Snapshot(views[0].index if views else -1, states, shown, bones, paused,
                         self.recording)
+
+    def is_named(self, name: str) -> bool:
+        """``name`` is a marker's name, not one the 3D tracker made up for an unnamed track
+        (``M001``...; a label or joint name of that form still counts as a name)."""
+        if name == PLACEHOLDER:
+            return False
+        return not AUTO_NAME.fullmatch(name) or name in self._order or name in self.names
+
+    def name_counts(self) -> tuple[int, int]:
+        """(named, shown): of the markers the newest frame shows (those with a position), how
+        many carry a name (see :meth:`is_named`); (0, 0) before the first frame."""
+        snap = self.snapshot(images=False, cameras=[])
+        if snap is None or snap.markers is None:
+            return 0, 0
+        markers = snap.markers
+        shown = [n for n, ok in zip(markers.names, np.isfinite(markers.xyz).all(axis=1),
+                                    strict=True) if ok]
+        return sum(self.is_named(n) for n in shown), len(shown)
 
     def _bones(self, names: list[str]) -> list[tuple[int, int]]:
         """:func:`bones_between` the skeleton's joints, for the markers ``names`` (kept for
@@ -1255,6 +1360,7 @@ class Session:
                 self._say("error", str(err))
                 self._paused = True
                 return
+            core.marker_model = self._marker_model
             self._core = core
             self._segments += 1
             restart_now = self._restart or self._paused or self._closing
@@ -1319,6 +1425,9 @@ class Session:
         self._last = (markers, views)
         self._preparing = None
         self._last_index = views[0].index
+        self._learn_count += 1
+        if self._learn_count % LEARN_EVERY == 0:
+            self._learn(markers)
         rec = self._recording
         if rec is not None and rec.first_index is None and rec.frames:
             rec.first_index = views[0].index - rec.frames + 1
@@ -1395,7 +1504,9 @@ def _describe(err: BaseException | None) -> str:
 
 
 class SyntheticRig:
-    """The synthetic rig the default session films (the packaged walk), and a wand for it."""
+    """The synthetic rig the default session films (the packaged walk, played forward and
+    back again without a jump: see :func:`~openmocap.cameras.synthetic.looped_position`),
+    and a wand for it."""
 
     def __init__(self, n_cameras: int = 4, rate: float = 100.0, seed: int = 0) -> None:
         self.n_cameras, self.rate, self.seed = n_cameras, rate, seed

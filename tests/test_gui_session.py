@@ -152,10 +152,15 @@ def test_record_then_read_the_trc_back(live: Session, tmp_path: Path) -> None:
     table = read_trc(out)
     assert table.n_frames == done.frames >= 40
     assert table.names == live.label_order and table.rate == 100.0
-    # The markers are where the synthetic walk put them (frame i shows motion frame i % n).
+    # The markers are where the synthetic walk put them (frame i shows the motion at
+    # motion_position(i), between two of its frames where the playback slows to turn round).
     rig = live.rig._walk
     first = done.first_index
-    truth = rig.motion.xyz[(first + np.arange(table.n_frames)) % rig.n_frames]
+    camera = live.cameras[0].camera
+    position = np.array([camera.motion_position(i) for i in first + np.arange(table.n_frames)])
+    f0 = np.minimum(np.floor(position).astype(int), rig.n_frames - 2)
+    w = (position - f0)[:, None, None]
+    truth = (1 - w) * rig.motion.xyz[f0] + w * rig.motion.xyz[f0 + 1]
     columns = [rig.motion.names.index(n) for n in table.names]
     error = np.linalg.norm(table.xyz - truth[:, columns], axis=2)
     assert np.isfinite(error).mean() > 0.6
@@ -373,7 +378,7 @@ def test_live_synthetic_cameras_render_the_scene_on_every_loop() -> None:
     """The live cameras keep each frame's marker light: the images stay the scene's."""
     from openmocap.cameras.synthetic import synthetic_rig_cameras
 
-    cameras, _ = synthetic_rig_cameras(2, realtime=False, n_frames=4)
+    cameras, _ = synthetic_rig_cameras(2, realtime=False, n_frames=4, loop_mode="wrap")
     camera = cameras[1]
     camera.open()
     grabbed = [camera.grab().image for _ in range(8)]  # two loops: kept light the second time

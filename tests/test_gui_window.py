@@ -67,6 +67,12 @@ def test_the_window_shows_every_camera_and_its_status(open_window, qtbot) -> Non
     qtbot.waitUntil(lambda: all("fps" in label.text() and not label.text().endswith(" 0.0 fps")
                                 for label in window._status_labels.values()), timeout=WAIT_MS)
     assert "640×480" in window._status_labels["cam0"].text()
+    window.refresh_status()
+    named, shown = window.named_label.text().removesuffix(" named").split("/")
+    assert int(named) == int(shown) > 5  # the labelled mode's markers are the labels
+    labels_menu = next(a.menu() for a in window.menuBar().actions() if a.text() == "&Labels")
+    assert {"Save marker model…", "Load marker model…"} <= {a.text() for a in
+                                                            labels_menu.actions()}
     assert "threshold → alpha-beta → svd → trc" in window.algorithms_label.text()
     assert window.capture_label.text().startswith("live")
     camera = window.camera_windows["cam0"]
@@ -136,6 +142,17 @@ def test_save_and_reload_labels(open_window, qtbot, tmp_path: Path) -> None:
     assert session.labels() == saved and "Labels loaded" in window.message_bar.text()
     window.load_labels(tmp_path / "missing.toml")
     assert "labels file not found" in window.message_bar.text()
+    window.message_bar.hide()  # dismissed: an error stays up until then
+    window.toggle_pause()
+    frames_after(qtbot, session, 30)  # the marker model learns from the named markers
+    window.save_marker_model(tmp_path / "model.toml")
+    assert (tmp_path / "model.toml").is_file() and "Marker model" in window.message_bar.text()
+    window.load_marker_model(tmp_path / "model.toml")
+    assert "loaded from" in window.message_bar.text()
+    assert session.marker_model_source == str(tmp_path / "model.toml")
+    (tmp_path / "bad.toml").write_text("not = [toml")
+    window.load_marker_model(tmp_path / "bad.toml")
+    assert window.message_bar.level == "error" and "malformed TOML" in window.message_bar.text()
 
 
 def test_record_and_read_the_trc_back(open_window, qtbot, tmp_path: Path) -> None:

@@ -323,7 +323,8 @@ def test_synthetic_cameras_render_the_take_views() -> None:
 
 def test_a_looping_camera_starts_again() -> None:
     model = make_rig(1, default_motion().xyz).cameras[0]
-    camera = SyntheticCamera(model, rate=50.0, realtime=False, n_frames=4, style=QUIET)
+    camera = SyntheticCamera(model, rate=50.0, realtime=False, n_frames=4, style=QUIET,
+                             loop_mode="wrap")
     images = [camera.grab() for _ in range(6)]
     assert [f.index for f in images] == list(range(6))
     np.testing.assert_array_equal(images[4].image, images[0].image)

@@ -17,6 +17,45 @@ from openmocap.types import Frame, MarkerTable
 LIGHT_CACHE_BYTES = 24_000_000
 """Most memory one camera spends keeping its frames' marker light (see :meth:`SyntheticCamera.
 grab`); a motion too long for it has its later frames' light computed on every loop."""
+LOOP_MODES = ("bounce", "wrap")
+"""How a looping camera plays its motion again (see :func:`looped_position`)."""
+EASE_S = 0.1
+"""A bouncing camera slows down to a stop over this long before each end of its motion, and
+speeds up again after it (see :func:`looped_position`)."""
+
+
+def looped_position(index: int, n_frames: int, mode: str = "bounce", ease: float = 0.0
+                    ) -> float:
+    """The (fractional) frame of an ``n_frames`` motion a looping camera shows as its frame
+    ``index``.
+
+    ``"bounce"`` plays the motion forward, then backward, then forward again: every step
+    between two frames shown is at most a step of the motion itself, so the markers never
+    jump (a walk would jump back from where it ends to where it starts, and every 3D track
+    would die there). To turn round without a jerk either (a marker's velocity reversed in
+    one frame is a step twice its speed away from where a tracker predicts it), the playback
+    slows to a stop over the ``ease`` frames before each end, and speeds up over the ``ease``
+    frames after (a parabola in time; at most half the motion): frame ``index`` 0 shows frame
+    0, and the period is ``2 * (n_frames - 1 + ease)`` frames. ``"wrap"`` starts again from
+    frame 0 after frame ``n_frames - 1``.
+    """
+    if mode not in LOOP_MODES:
+        raise ValueError(f"loop mode must be one of {', '.join(LOOP_MODES)}, got {mode!r}")
+    if n_frames <= 1:
+        return 0.0
+    if mode == "wrap":
+        return float(index % n_frames)
+    last = n_frames - 1
+    ease = min(max(float(ease), 0.0), last / 2)
+    half = last + ease
+    t = float(index) % (2 * half)
+    if t > half:
+        t = 2 * half - t  # on the way back
+    if ease > 0 and t < ease:
+        return t * t / (2 * ease)
+    if ease > 0 and t > half - ease:
+        return last - (half - t) ** 2 / (2 * ease)
+    return t - ease / 2
 
 
 class SyntheticCamera(Camera):
@@ -30,13 +69,19 @@ class SyntheticCamera(Camera):
     rate : frames per second.
     realtime : :meth:`grab` waits until frame i's time (i / rate after
         :meth:`open`); False renders as fast as asked.
-    loop : start the motion again after its last frame; otherwise
+    loop : play the motion again after its last frame, as ``loop_mode`` says; otherwise
         :meth:`grab` returns None after ``n_frames`` (default: the motion's length).
+    loop_mode : ``"bounce"`` (forward, then backward: no jump) or ``"wrap"`` (from frame 0
+        again); see :func:`looped_position`.
+    ease_s : a bouncing camera slows to a stop over this long before each end of the motion
+        (and speeds up after); its frames there show the motion between two of its frames
+        (the markers' pixels interpolated).
     clutter : static clutter for this camera (see :class:`Clutter`), or None.
     seed : seeds the sensor noise.
 
     Frame ``index`` counts from 0 since :meth:`open` and its ``timestamp`` is
-    ``index / rate``; frame ``index`` shows motion frame ``index % n_frames``.
+    ``index / rate``; frame ``index`` shows the motion at :meth:`motion_position`
+    ``(index)``.
     Each motion frame's marker light is computed once and kept (up to
     :data:`LIGHT_CACHE_BYTES`), so a looping camera renders its later loops
     several times faster; the images are the scene's (:meth:`Scene.render`) all the same.
@@ -50,6 +95,8 @@ class SyntheticCamera(Camera):
         *,
         realtime: bool = True,
         loop: bool = True,
+        loop_mode: str = "bounce",
+        ease_s: float = EASE_S,
         n_frames: int | None = None,
         style: RenderStyle = RenderStyle(),  # noqa: B008 - frozen dataclass
         clutter: Clutter | None = None,
@@ -64,6 +111,12 @@ class SyntheticCamera(Camera):
         self.realtime = realtime
         self.live = realtime
         self.loop = loop
+        if loop_mode not in LOOP_MODES:
+            raise ValueError(f"loop_mode must be one of {', '.join(LOOP_MODES)}, "
+                             f"got {loop_mode!r}")
+        self.loop_mode = loop_mode
+        self.ease = max(float(ease_s), 0.0) * self.rate
+        """Frames a bouncing camera takes to slow down to each end of the motion."""
         if scene is None:
             prepared = prepare_motion(motion, rate, n_frames)
             calibration = Calibration([model])
@@ -88,6 +141,13 @@ class SyntheticCamera(Camera):
         """This camera's index in :attr:`scene`."""
         return self._k
 
+    def motion_position(self, index: int) -> float:
+        """The (fractional) motion frame this camera's frame ``index`` shows (see
+        :func:`looped_position`)."""
+        if not self.loop:
+            return float(index)
+        return looped_position(index, self.n_frames, self.loop_mode, self.ease)
+
     def open(self) -> None:
         self._index = 0
         self._start = time.perf_counter()
@@ -111,27 +171,43 @@ class SyntheticCamera(Camera):
             wait = self._start + i / self.rate - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-        image = self._render(i % self.n_frames)
+        image = self._render(self.motion_position(i))
         self._index += 1
         return Frame(self.name, i, i / self.rate, image)
 
-    def _render(self, frame: int) -> np.ndarray:
-        """(height, width) uint8 image of motion frame ``frame``: ``Scene.render``'s, from
-        the frame's marker light kept since the last loop."""
+    def _render(self, position: float) -> np.ndarray:
+        """(height, width) uint8 image of the motion at frame ``position``: at a whole frame,
+        ``Scene.render``'s, from the frame's marker light kept since the last loop; between
+        two frames, the markers drawn in the nearer one, at their pixels interpolated."""
         scene = self.scene
-        light = self._light.get(frame)
+        key = round(position, 6)
+        light = self._light.get(key)
         if light is None:
-            views = scene.views
-            drawn = views.drawn[self._k, frame]
-            light = pixel_light(self.size, views.pixels[self._k, frame, drawn],
-                                views.radius[self._k, frame, drawn], scene.style)
+            pixels, radius = self._markers_at(key)
+            light = pixel_light(self.size, pixels, radius, scene.style)
             light = (light[0].astype(np.int32), light[1])
             size = light[0].nbytes + light[1].nbytes
             if self._light_bytes + size <= LIGHT_CACHE_BYTES:
-                self._light[frame] = light
+                self._light[key] = light
                 self._light_bytes += size
         clutter = None if scene.clutter is None else scene.clutter[self._k]
         return render_light(self.size, light[0], light[1], self._rng, scene.style, clutter)
+
+    def _markers_at(self, position: float) -> tuple[np.ndarray, np.ndarray]:
+        """(k, 2) pixels and (k,) radii of the markers drawn at motion frame ``position``."""
+        views, k = self.scene.views, self._k
+        whole = int(round(position))
+        drawn = views.drawn[k, whole]
+        if abs(position - whole) < 1e-6:
+            return views.pixels[k, whole, drawn], views.radius[k, whole, drawn]
+        f0 = min(int(np.floor(position)), self.n_frames - 2)
+        w = position - f0
+        pixels = (1 - w) * views.pixels[k, f0] + w * views.pixels[k, f0 + 1]
+        radius = (1 - w) * views.radius[k, f0] + w * views.radius[k, f0 + 1]
+        lacking = ~(np.isfinite(pixels).all(axis=1) & np.isfinite(radius))
+        pixels[lacking] = views.pixels[k, whole, lacking]
+        radius[lacking] = views.radius[k, whole, lacking]
+        return pixels[drawn], radius[drawn]
 
 
 def synthetic_rig_cameras(
@@ -142,6 +218,8 @@ def synthetic_rig_cameras(
     seed: int = 0,
     realtime: bool = True,
     loop: bool = True,
+    loop_mode: str = "bounce",
+    ease_s: float = EASE_S,
     n_frames: int | None = None,
     style: RenderStyle = RenderStyle(),  # noqa: B008 - frozen dataclass
     clutter: bool = True,
@@ -154,8 +232,8 @@ def synthetic_rig_cameras(
     """
     scene = build_scene(motion, n, n_frames, rate, seed, style, clutter, occlusion)
     cameras = [
-        SyntheticCamera(model, rate=rate, realtime=realtime, loop=loop, style=style, seed=seed,
-                        scene=scene, scene_index=k)
+        SyntheticCamera(model, rate=rate, realtime=realtime, loop=loop, loop_mode=loop_mode,
+                        ease_s=ease_s, style=style, seed=seed, scene=scene, scene_index=k)
         for k, model in enumerate(scene.calibration.cameras)
     ]
     return cameras, scene.calibration

@@ -113,6 +113,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._build_menus()
         self._build_toolbar()
         self._build_parameters()
+        self._build_status()
         self._sync_camera_windows()
         self.arrange()
         if opengl:
@@ -167,6 +168,13 @@ class MainWindow(QtWidgets.QMainWindow):
         self.save_labels_action = a("Save labels…", self.save_labels, "Ctrl+S", name="save_labels")
         self.load_labels_action = a("Load labels…", self.load_labels, "Ctrl+L", name="load_labels")
         self.clear_labels_action = a("Clear all labels", self.clear_labels, name="clear_labels")
+        self.save_model_action = a("Save marker model…", self.save_marker_model,
+                                   tip="Save the distances between the named markers learned "
+                                   "so far (to name markers by in a later session)",
+                                   name="save_marker_model")
+        self.load_model_action = a("Load marker model…", self.load_marker_model,
+                                   tip="Name markers by a saved marker model's distances",
+                                   name="load_marker_model")
         self.settings_action = a("Settings", self.toggle_parameters, "Ctrl+P",
                                  "Show the detection and tracking parameters", checkable=True,
                                  name="settings")
@@ -195,6 +203,8 @@ class MainWindow(QtWidgets.QMainWindow):
         labels = bar.addMenu("&Labels")
         labels.addActions([self.load_names_action, self.save_labels_action,
                            self.load_labels_action, self.clear_labels_action])
+        labels.addSeparator()
+        labels.addActions([self.save_model_action, self.load_model_action])
         settings = bar.addMenu("&Settings")
         settings.addActions([self.settings_action, self.load_settings_action,
                              self.save_settings_action])
@@ -243,6 +253,15 @@ class MainWindow(QtWidgets.QMainWindow):
         self.addDockWidget(QtCore.Qt.DockWidgetArea.RightDockWidgetArea, dock)
         dock.hide()
         self.parameters_dock = dock
+
+    def _build_status(self) -> None:
+        """The status bar's count of the markers shown that carry a name."""
+        label = QtWidgets.QLabel()
+        label.setObjectName("status_named")
+        label.setStyleSheet("padding: 0 6px;")
+        label.setToolTip("Markers shown that carry a name, of all the markers shown")
+        self.statusBar().addPermanentWidget(label)
+        self.named_label = label
 
     def _sync_camera_windows(self) -> None:
         """One window per camera of the session (cameras come and go)."""
@@ -387,6 +406,10 @@ class MainWindow(QtWidgets.QMainWindow):
             if label is not None:
                 label.setText(f"{cam.name}  {cam.size[0]}×{cam.size[1]}  "
                               f"{fps.get(cam.name, 0.0):5.1f} fps")
+        named, shown = self.session.name_counts()
+        self.named_label.setText(f"{named}/{shown} named")
+        self.named_label.setStyleSheet("padding: 0 6px;" + (
+            " color: #cc9;" if named < shown else ""))
         rec = self.session.recording
         preparing = self.session.preparing
         if preparing is not None and rec is None:
@@ -554,6 +577,24 @@ class MainWindow(QtWidgets.QMainWindow):
         if path:
             if self._guard("labels", lambda: self.session.load_labels(path)):
                 self.show_message("info", f"Labels loaded from {path}")
+
+    def save_marker_model(self, path: str | Path | None = None) -> None:
+        path = path or self._ask_save("Save marker model", "marker_model.toml",
+                                      "Marker model (*.toml)")
+        if path:
+            model = self._guard("marker model", lambda: self.session.save_marker_model(path))
+            if model is not None:
+                self.show_message("info", f"Marker model ({len(model)} markers, "
+                                  f"{model.frames} frames) saved to {path}")
+
+    def load_marker_model(self, path: str | Path | None = None) -> None:
+        path = path or self._ask_open("Load marker model",
+                                      "Marker model (*.toml);;All files (*)")
+        if path:
+            model = self._guard("marker model", lambda: self.session.load_marker_model(path))
+            if model is not None:
+                self.show_message("info", f"Marker model ({len(model)} markers) loaded from "
+                                  f"{path}")
 
     # ----------------------------------------------------------------------------------------
     # Capture

@@ -13,8 +13,15 @@ other cameras need no click. A clicked POI that no point uses yet (its
 marker is seen by one camera only) is followed in its camera, while
 nothing else comes near it, until a track's point uses it.
 
-A marker-set template names the tracks afterwards (``process --template``,
-:func:`~openmocap.labels.template.label_table`).
+Names stick: once anything is labelled (or a ``marker_model`` is given), an
+:class:`~openmocap.labels.naming.OnlineNamer` tests every unnamed track against the
+marker set each frame and gives it the label it fits -- a marker back from an occlusion
+takes its name again, live. A marker-set template names the tracks afterwards
+(``process --template``, :func:`~openmocap.labels.template.label_table`); ``process``
+names them again over the whole take (:func:`~openmocap.labels.naming.name_table`), and
+with ``keep_tentative`` the points of tracks not yet confirmed are kept so that
+:meth:`TrackingReconstructor.backfill` can write them into the columns their tracks
+got afterwards.
 """
 
 from __future__ import annotations
@@ -45,6 +52,9 @@ nearest is 2.5 times as far and this much farther, and its blob does not grow (m
 may miss ``PENDING_MISSES`` frames in a row (it is looked for where its steps take it). Each
 camera that clicked the label follows its own POI."""
 PENDING_MISSES = 5
+HOLD_S = 0.1
+"""With a marker set to name by, a new track waits this long for its name before it is
+written as an ``M###`` column of its own."""
 
 
 @dataclass
@@ -96,6 +106,18 @@ class TrackingReconstructor(Reconstructor):
         self.pois_used = 0
         """POIs of the first ``CHECK_FRAMES`` frames, and how many a 3D point used."""
         self.calibration_source = "calibration"
+        self.marker_model = None
+        """A :class:`~openmocap.labels.model.MarkerModel` to name tracks by (set before
+        :meth:`start`); without one, the labels' own distances are learned as it runs."""
+        self.namer = None
+        self.name_online = True
+        """Name tracks from the marker set as frames come (live). ``process`` turns it off:
+        it names the whole take afterwards, better, and a time chunk must track as the
+        whole take does."""
+        self.keep_tentative = False
+        """Keep each frame's points and tracks for :meth:`backfill` (offline only: it grows
+        with the take)."""
+        self._log: list[tuple] = []
 
     def start(
         self,
@@ -120,6 +142,13 @@ class TrackingReconstructor(Reconstructor):
         self.clicks = dict(clicks or {})
         self.bind_px = bind_px
         self.merge_ratio = self.parameters.merge_ratio
+        self.namer = None
+        self._log = []
+        if self.name_online and (names or self.marker_model is not None):
+            from openmocap.labels.naming import OnlineNamer
+
+            self.namer = OnlineNamer(list(names or []), self.marker_model, rate=self.rate)
+            self.tracks.hold = round(HOLD_S * self.rate)
 
     @property
     def names(self) -> list[str]:
@@ -143,10 +172,89 @@ class TrackingReconstructor(Reconstructor):
         track_ids = tracks.associate(points, points.area)
         self._apply_labels(views, points, track_ids)
         frame = tracks.commit(points, track_ids)
+        if self.keep_tentative:
+            self._log.append((self.frames, frame.track.copy(), frame.column.copy(),
+                              np.array(points.xyz, np.float64), np.array(points.residual),
+                              np.asarray(points.pois) >= 0))
         self.frames += 1
         if self.frames <= CHECK_FRAMES:
             self._check_fit(views, points)
-        return self._markers(points, frame)
+        markers = self._markers(points, frame)
+        self._last_xyz = np.asarray(points.xyz, np.float64).reshape(-1, 3)
+        if (self.namer is None and self.name_online
+                and any(not _unnamed(c) for c in tracks.columns)):
+            from openmocap.labels.naming import OnlineNamer
+
+            self.namer = OnlineNamer([], self.marker_model, rate=self.rate or 100.0)  # a click
+            tracks.hold = round(HOLD_S * (self.rate or 100.0))
+        if self.namer is not None:
+            self._rename(markers, frame)
+        return markers
+
+    def _rename(self, markers: Markers3D, frame: TrackFrame) -> None:
+        """Give unnamed tracks the labels the namer finds they fit (from the next frame)."""
+        tracks = self.tracks
+        assert tracks is not None and self.namer is not None
+        wait = np.flatnonzero((frame.column < 0) & (frame.track >= 0))
+        rows = tracks._rows(frame.track[wait])
+        ok = rows >= 0
+        wait, rows = wait[ok], rows[ok]
+        wait = wait[tracks.confirmed[rows]]  # confirmed, waiting for a column
+        found, waiting = self.namer.step(
+            markers.names, markers.xyz * self.mm_per_unit, frame.track[wait],
+            self._last_xyz[wait] * self.mm_per_unit)
+        ids, names = [], []
+        for column, name in found.items():
+            point = np.flatnonzero(frame.column == column)
+            if len(point) and frame.track[point[0]] >= 0:
+                ids.append(int(frame.track[point[0]]))
+                names.append(name)
+        for track, name in waiting.items():
+            ids.append(track)
+            names.append(name)
+        if ids:
+            tracks.label(np.array(ids, np.int64), names)
+
+    def tentative(self) -> tuple[np.ndarray, ...]:
+        """The points of tracks before they had a column (a new track's first frames, a
+        returning marker's while it was being recognised), with the column each track got
+        afterwards: (frames (k,) from the run's first, columns (k,), positions (k, 3),
+        residuals (k,), cameras (k, C) bool, and the frame (k,) each track got its column).
+        Needs ``keep_tentative``."""
+        empty = (np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, 3)), np.empty(0),
+                 np.empty((0, self.correspondence.n_cameras), bool), np.empty(0, np.int64))
+        if not self._log:
+            return empty
+        frames = np.concatenate([np.full(len(entry[1]), entry[0]) for entry in self._log])
+        track, column, points, res, seen = (
+            np.concatenate([entry[k] for entry in self._log]) for k in range(1, 6))
+        named = (column >= 0) & (track >= 0)
+        ids, first = np.unique(track[named], return_index=True)
+        col_of = column[named][first]
+        wait = np.flatnonzero((column < 0) & (track >= 0))
+        if len(ids) == 0 or len(wait) == 0:
+            return empty
+        pos = np.minimum(np.searchsorted(ids, track[wait]), len(ids) - 1)
+        hit = ids[pos] == track[wait]
+        src = wait[hit]
+        return (frames[src], col_of[pos[hit]], points.reshape(-1, 3)[src], res[src],
+                seen.reshape(len(track), -1)[src], frames[named][first][pos[hit]])
+
+    def backfill(self, xyz: np.ndarray, residual: np.ndarray,
+                 cameras: np.ndarray | None = None) -> int:
+        """Write :meth:`tentative` into the run's table where its columns have no sample:
+        ``xyz`` (F, n, 3), ``residual`` (F, n) and ``cameras`` (F, n, C), in place; the
+        samples written."""
+        f, c, points, res, seen, _ = self.tentative()
+        ok = (f < len(xyz)) & (c < xyz.shape[1])
+        f, c, points, res, seen = f[ok], c[ok], points[ok], res[ok], seen[ok]
+        empty = ~np.isfinite(xyz[f, c]).all(axis=1)
+        f, c = f[empty], c[empty]
+        xyz[f, c] = points[empty]
+        residual[f, c] = res[empty]
+        if cameras is not None and seen.shape[1] == cameras.shape[2]:
+            cameras[f, c] = seen[empty]
+        return int(len(f))
 
     def _check_fit(self, views: list[CameraView], points: Points3D) -> None:
         """Refuse a calibration that does not fit the take: after ``CHECK_FRAMES`` frames
@@ -264,6 +372,10 @@ class TrackingReconstructor(Reconstructor):
             np.ascontiguousarray(points.residual, np.float64),
             np.ascontiguousarray(points.pois, np.int64), len(tracks.columns))
         return Markers3D(list(tracks.columns), xyz, residual, cameras)
+
+
+def _unnamed(name: str) -> bool:
+    return name[:1] == "M" and name[1:].isdigit()
 
 
 def _users(pois_of_camera: np.ndarray, n: int) -> np.ndarray:

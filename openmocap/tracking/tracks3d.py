@@ -171,6 +171,9 @@ class Tracks3D:
         self.sum_d2 = np.empty((2, 0, 0))
         self._predicted = empty3
         self._gate = np.empty(0)
+        self.hold = 0
+        """Frames a confirmed new track waits, unwritten, before it gets an ``M###`` column:
+        time for a marker-set model to give it its name instead (0: none)."""
 
     # --- names ------------------------------------------------------------------------------
 
@@ -433,9 +436,11 @@ class Tracks3D:
         # A new track that looks like a lost one waits (unwritten) until that is settled,
         # rather than starting a column it would leave a few frames later.
         waiting = {tid for tid, _ in self._streak}
-        new = [row for row in np.flatnonzero(
-            self.confirmed & (self.column < 0) & (self.age == 0)).tolist()
-            if int(self.id[row]) not in waiting]
+        ready = self.confirmed & (self.column < 0) & (self.age == 0)
+        if self.hold:  # a namer may still name it (TrackingReconstructor)
+            ready &= self.hits >= BIRTH_FRAMES + self.hold
+        new = [row for row in np.flatnonzero(ready).tolist()
+               if int(self.id[row]) not in waiting]
         if len(new) > 1:  # not in the order of their rows (births since the tracker began):
             # a time chunk's tracker names them as the whole take's does.
             point = dict(zip(self._rows(track_of_point).tolist(), range(len(pois)), strict=True))
