@@ -156,6 +156,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--cameras", type=int, default=8)
+    parser.add_argument("--markers", type=int, nargs="+", default=[10, 25, 50, 80, 110])
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core
@@ -166,7 +167,7 @@ def main() -> None:
           f"{'naming':>9} {'per marker':>11} {'first frame':>12} {'wall':>9} {'columns':>8} "
           f"{'offline naming':>15}")
     results = {}
-    for m in (10, 25, 50, 80, 110):
+    for m in args.markers:
         r = run(m, args.frames, args.cameras)
         results[m] = r
         print(f"{m:>8} {1e3 * r['median']:>7.2f}ms {1e3 * r['p90']:>7.2f}ms "
@@ -174,13 +175,16 @@ def main() -> None:
               f"{1e3 * r['naming']:>7.3f}ms "
               f"{1e6 * r['median'] / m:>9.1f}us {1e3 * r['first']:>10.1f}ms "
               f"{1e3 * r['wall']:>7.2f}ms {r['columns']:>8} {1e3 * r['offline']:>12.2f}ms")
-    growth = results[110]["median"] / results[10]["median"]
-    print(f"growth 10 -> 110 markers: x{growth:.1f} for x11 markers "
-          f"(linear would be x11, quadratic x121)")
-    goal = results[50]["median"]
-    print(f"8 cameras x 50 markers, correspondence + tracking + naming: {1e3 * goal:.2f} ms per "
-          f"frame (goal <= 1 ms): {'met' if goal <= 1e-3 else 'NOT met'}; naming alone "
-          f"{1e3 * results[50]['naming']:.3f} ms")
+    low, high = min(results), max(results)
+    growth = results[high]["median"] / results[low]["median"]
+    print(f"growth {low} -> {high} markers: x{growth:.1f} for x{high / low:.1f} markers "
+          f"(linear would be x{high / low:.1f}, quadratic x{(high / low) ** 2:.0f})")
+    if 50 in results:
+        goal = results[50]["median"]
+        print(f"{args.cameras} cameras x 50 markers, correspondence + tracking + naming: "
+              f"{1e3 * goal:.2f} ms per frame (goal <= 1 ms): "
+              f"{'met' if goal <= 1e-3 else 'NOT met'}; naming alone "
+              f"{1e3 * results[50]['naming']:.3f} ms")
 
 
 if __name__ == "__main__":

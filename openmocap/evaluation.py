@@ -10,16 +10,13 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from openmocap.errors import InputError
-
-UNNAMED = re.compile(r"M\d{3,}")
-"""Names of unlabelled tracks (SPEC section 4): left out of the named scoring."""
+from openmocap.labels.names import UNNAMED  # unlabelled tracks: left out of the named scoring
 
 
 @dataclass

@@ -2,29 +2,17 @@
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from test_gui_session import wait_until  # the session tests' wait, one place
 
 from openmocap.cameras.synthetic import SyntheticCamera, looped_position
 from openmocap.errors import InputError
 from openmocap.labels.model import MarkerModel, load_model
 from openmocap.session import Session, SyntheticRig, synthetic_session
 from openmocap.settings import Settings
-
-WAIT = 60.0
-"""Seconds a test waits for the capture to get somewhere (the machine may be busy)."""
-
-
-def wait_until(condition: Callable[[], object], timeout: float = WAIT, what: str = "") -> None:
-    end = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what or condition}")
-        time.sleep(0.02)
 
 
 def frames_after(session: Session, n: int) -> None:

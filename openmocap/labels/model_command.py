@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from openmocap.errors import InputError
-from openmocap.evaluation import UNNAMED
+from openmocap.labels.names import UNNAMED
 
 
 def add_parser(subparsers: Any) -> None:

@@ -1,10 +1,20 @@
-"""A plain names file: one marker name per line (``#`` starts a comment)."""
+"""Marker names: a plain names file (one marker name per line, ``#`` starts a comment), and
+the names the tracker gives markers nobody named."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from openmocap.errors import InputError
+
+UNNAMED = re.compile(r"M\d{3,}")
+"""The tracker's names for markers no label names: ``M001``, ``M002``, ... (SPEC section 4)."""
+
+
+def is_unnamed(name: str) -> bool:
+    """Whether ``name`` is one the tracker gave (``M001``...), not a label."""
+    return UNNAMED.fullmatch(name) is not None
 
 
 def read_names(path: str | Path) -> list[str]:

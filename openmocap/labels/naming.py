@@ -20,17 +20,14 @@ duplicates of named markers, blips and static points (reflections), which are dr
 
 from __future__ import annotations
 
-import re
 import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from openmocap.labels.model import MarkerModel
+from openmocap.labels.names import UNNAMED
 from openmocap.reconstruction.rigid import rigid_fit
-
-UNNAMED = re.compile(r"M\d{3,}")
-"""The tracker's names for unnamed columns (SPEC section 4)."""
 
 FIT_SIGMAS = 4.0
 NOISE_MM = 1.0
@@ -70,6 +67,8 @@ STRONG = 1.0
 """A distance steady within this many times the noise while it turns is rigid for sure."""
 REFERENCE_S = 0.3
 MAX_UNNAMED = 200
+STAT_FRAMES = 300
+"""The pair statistics of a long take are taken over this many frames of it, evenly."""
 LASTING_S = 0.5
 """An unnamed column seen this long is a marker of its own (live)."""
 """The labels' first seconds, the reference a swap is told by."""
@@ -133,6 +132,13 @@ class Expectation:
     """Frames each pair was seen together (what its statistics rest on)."""
     noise_mm: float = NOISE_MM
     """The take's noise of a distance (:func:`distance_noise`)."""
+
+    def rows(self, names: np.ndarray) -> Expectation:
+        """The expectation of candidate names ``names`` only (rows; partners stay all): what
+        :func:`candidate_scores` and :func:`choose` need to weigh just those."""
+        return Expectation(self.mean[names], self.tol[names], self.candidate[names],
+                           self.confirmed[names], self.low[names], self.high[names],
+                           self.n[names], self.noise_mm)
 
     @classmethod
     def of(cls, model: MarkerModel, noise_mm: float = NOISE_MM) -> Expectation:
@@ -232,14 +238,29 @@ def _pair_row(x: np.ndarray, seen: np.ndarray, a: int, rows: np.ndarray
         has = n > 0
         has[a] = False
         if has.any():
-            q = np.nanpercentile(d[:, has], [1, 5, 50, 95, 99], axis=0)
+            q = _quantiles(d[:, has], n[has], (0.01, 0.05, 0.5, 0.95, 0.99))
             med[has], spread[has] = q[2], (q[3] - q[1]) / 3.29
             low[has], high[has] = q[0], q[4]
             rel = xa[:, None, :] - x[rows][:, has]  # (R, k, 3), NaN where b not seen
-            moved[has] = (np.nanmax(rel, axis=0) - np.nanmin(rel, axis=0)).max(axis=1)
-            at = np.where(np.isnan(rel), np.nan, xa[:, None, :])  # a, where b was seen too
-            travel[has] = (np.nanmax(at, axis=0) - np.nanmin(at, axis=0)).max(axis=1)
+            both = np.isfinite(rel)
+            moved[has] = _span(rel, both)
+            travel[has] = _span(np.broadcast_to(xa[:, None, :], rel.shape), both)
     return n, med, spread, low, high, moved, travel
+
+
+def _span(v: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """(k,) the largest range of a coordinate of ``v`` (R, k, 3) over the rows ``use``."""
+    high = np.where(use, v, -np.inf).max(axis=0)
+    low = np.where(use, v, np.inf).min(axis=0)
+    return np.where(np.isfinite(high - low), high - low, 0.0).max(axis=1)
+
+
+def _quantiles(d: np.ndarray, n: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
+    """Quantiles ``qs`` of each column of ``d`` (R, k) over its ``n`` (k,) finite values,
+    nearest rank: (len(qs), k). (``np.nanpercentile`` loops over columns; this sorts once.)"""
+    ordered = np.sort(d, axis=0)  # NaN last
+    cols = np.arange(d.shape[1])
+    return np.stack([ordered[np.round(q * (n - 1)).astype(np.int64), cols] for q in qs])
 
 
 def candidate_scores(x: np.ndarray, named: np.ndarray, expect: Expectation
@@ -293,10 +314,10 @@ def choose(fit: np.ndarray, total: np.ndarray, out: np.ndarray, turned: np.ndarr
     frac = np.where(enough, fit / np.maximum(total, 1), 0.0)
     agree = enough & (frac >= AGREE)
     # A partner that does not fit speaks against a name only if what the model knows of
-    # the pair rests on half as many frames as the track spans: a longer track that keeps
+    # the pair rests on as many frames as the track spans: a longer track that keeps
     # its distance elsewhere shows the pair not rigid after all (a head nods on the neck).
     disagree = (expect.candidate & enough & (frac < 0.5)
-                & (expect.n >= 0.5 * (frames if span is None else span)))
+                & (expect.n >= (frames if span is None else span)))
     # A confirmed one is against when the distance to it holds steady, but at another
     # length; one that wanders says the pair was not rigid after all.
     against = (disagree & expect.confirmed & (steady[None, :] <= expect.tol)).sum(axis=1)
@@ -484,7 +505,8 @@ def name_table(
         return len(frags) - 1
 
     def expectation() -> Expectation:
-        return Expectation.of_table(P, prior, noise_mm=noise)
+        return Expectation.of_statistics(robust_statistics(P, max_frames=STAT_FRAMES), prior,
+                                         noise_mm=noise)
 
     # The labels' first frames say what the marker set is like before anything else: a
     # pair the tracker swapped soon after (two markers of a foot) is put right first.
@@ -510,15 +532,17 @@ def name_table(
                         changed = True
             # What the names learnt since may show wrong: a fragment that no longer fits its
             # name, judged on what the others of that name teach, loses it (for good).
-            stats = robust_statistics(P, max_frames=F)
-            seen = np.isfinite(P).all(axis=2)
+            step = max(1, -(-F // STAT_FRAMES))
+            Ps = P[::step]
+            stats = robust_statistics(Ps, max_frames=len(Ps))
+            seen = np.isfinite(Ps).all(axis=2)
             for i in order:
                 fr = frags[i]
                 if fr.name < 0 or i in trusted:
                     continue
                 rows = seen[:, fr.name].copy()
-                rows[fr.start:fr.stop] = False
-                row = _pair_row(P, seen, fr.name, rows)
+                rows[-(-fr.start // step):-(-fr.stop // step)] = False
+                row = _pair_row(Ps, seen, fr.name, rows)
                 without = tuple(np.array(s_) for s_ in stats)
                 for full, part in zip(without, row, strict=True):
                     full[fr.name] = part
@@ -685,14 +709,12 @@ def _sample(fr: Fragment) -> np.ndarray:
 def _still_fits(xyz: np.ndarray, fr: Fragment, P: np.ndarray, expect: Expectation) -> bool:
     """Whether a named fragment keeps its name on what is named now (no evidence: yes)."""
     frames = _sample(fr)
-    fit, total, out, turned, steady = candidate_scores(xyz[frames, fr.column], P[frames],
-                                                       expect)
-    a = fr.name
-    if not (total[a] >= 3).any():
+    sub = expect.rows(np.array([fr.name]))
+    fit, total, out, turned, steady = candidate_scores(xyz[frames, fr.column], P[frames], sub)
+    if not (total[0] >= 3).any():
         return True
-    allowed = np.zeros(len(fit), bool)
-    allowed[a] = True
-    return choose(fit, total, out, turned, steady, allowed, expect, len(frames), len(fr)) == a
+    return choose(fit, total, out, turned, steady, np.ones(1, bool), sub, len(frames),
+                  len(fr)) == 0
 
 
 def _no_objection(xyz: np.ndarray, fr: Fragment, a: int, P: np.ndarray,
@@ -702,14 +724,15 @@ def _no_objection(xyz: np.ndarray, fr: Fragment, a: int, P: np.ndarray,
     the segment puts ``a`` there."""
     frames = _sample(fr)
     x = xyz[frames, fr.column]
-    fit, total, out, _, _ = candidate_scores(x, P[frames], expect)
-    enough = total[a] >= 3
+    fit, total, out, _, _ = candidate_scores(x, P[frames], expect.rows(np.array([a])))
+    fit, total = fit[0], total[0]
+    enough = total >= 3
     # A pair counts when what it rests on is long enough (as in choose), or, for a near
     # partner (the same limb, most likely), whatever it rests on.
     weighty = (expect.n[a] >= 0.5 * len(fr)) | (expect.mean[a] <= NEAR_MM)
-    misfit = enough & (fit[a] < AGREE * total[a]) & expect.candidate[a] & weighty
-    agree = enough & (fit[a] >= AGREE * total[a]) & expect.candidate[a] & weighty
-    return (agree.any() and not misfit.any() and out[a] <= MAX_MISFIT * len(frames)
+    misfit = enough & (fit < AGREE * total) & expect.candidate[a] & weighty
+    agree = enough & (fit >= AGREE * total) & expect.candidate[a] & weighty
+    return (agree.any() and not misfit.any() and out[0] <= MAX_MISFIT * len(frames)
             and placed_where_expected(x, frames, a, P, expect))
 
 
@@ -722,11 +745,16 @@ def _best_name(xyz: np.ndarray, fr: Fragment, P: np.ndarray, owner: np.ndarray,
     if not free.any():
         return -1
     frames = _sample(fr)
-    fit, total, out, turned, steady = candidate_scores(xyz[frames, fr.column], P[frames],
-                                                       expect)
-    a = choose(fit, total, out, turned, steady, free, expect, len(frames), len(fr))
-    if a < 0:
+    cand = np.flatnonzero(free & expect.candidate.any(axis=1))  # free names it can tell
+    if len(cand) == 0:
         return -1
+    sub = expect.rows(cand)
+    fit, total, out, turned, steady = candidate_scores(xyz[frames, fr.column], P[frames], sub)
+    k = choose(fit, total, out, turned, steady, np.ones(len(cand), bool), sub, len(frames),
+               len(fr))
+    if k < 0:
+        return -1
+    a = int(cand[k])
     x = xyz[frames, fr.column]
     if not placed_where_expected(x, frames, a, P, expect) or (
             len(fr) < SHORT_FRAMES and not _tight(x, P[frames], a, expect)):
@@ -853,7 +881,7 @@ class OnlineNamer:
     """
 
     def __init__(self, names: list[str], prior: MarkerModel | None = None, *,
-                 every: int = 5, window: int = 400, refresh: int = 50,
+                 every: int = 5, window: int = 200, refresh: int = 100,
                  rate: float = 100.0) -> None:
         self.names = list(names)
         if prior is not None:
@@ -867,6 +895,7 @@ class OnlineNamer:
         self.kept = 0
         self.expect: Expectation | None = None
         self.samples: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.age: dict[tuple[int, int], int] = {}
         self.lived: dict[str, int] = {}
         self.lasting = max(1, round(LASTING_S * rate))
 
@@ -914,24 +943,35 @@ class OnlineNamer:
         if waiting is not None and waiting_xyz is not None:
             keys += [(1, int(t), waiting_xyz[i]) for i, t in enumerate(np.asarray(waiting))]
         alive = set()
+        tellable = self.expect.candidate.any(axis=1)
         for kind, c, point in keys:
             alive.add((kind, c))
             buf = self.samples.setdefault((kind, c), [])
             buf.append((np.array(point, np.float64), Y))
+            self.age[(kind, c)] = age = self.age.get((kind, c), 0) + 1
             if len(buf) > SAMPLE_FRAMES:
                 del buf[0]
-            if len(buf) < 3 or len(buf) % 2:
+            # Tested at 3, 6, 12, 24 samples, then every SAMPLE_FRAMES / 2: a track that
+            # fits no name costs little however long it runs.
+            if not (age in (3, 6, 12, 24) or (age > 24 and age % (SAMPLE_FRAMES // 2) == 0)):
                 continue
             x = np.array([b[0] for b in buf])
             named = np.array([b[1] for b in buf])
-            fit, total, outside, turned, steady = candidate_scores(x, named, self.expect)
-            free = ~taken & ~(np.isfinite(named).all(axis=2).any(axis=0))
+            free = ~taken & ~(np.isfinite(named).all(axis=2).any(axis=0)) & tellable
             if kind == 0:  # an unnamed column may take a label, not another column's name
                 free &= is_label
-            a = choose(fit, total, outside, turned, steady, free, self.expect, len(buf))
-            if a >= 0:
+            cand = np.flatnonzero(free)  # the names no track has now: usually a few
+            if len(cand) == 0:
+                continue
+            sub = self.expect.rows(cand)
+            fit, total, outside, turned, steady = candidate_scores(x, named, sub)
+            k = choose(fit, total, outside, turned, steady, np.ones(len(cand), bool), sub,
+                       len(buf))
+            if k >= 0:
+                a = int(cand[k])
                 (tracks if kind else out)[c] = self.names[a]
                 taken[a] = True
         for key in [key for key in self.samples if key not in alive]:
             del self.samples[key]  # a run's samples: gone with it
+            self.age.pop(key, None)
         return out, tracks

@@ -33,6 +33,7 @@ import numpy as np
 from openmocap.calibration.camera import Calibration
 from openmocap.errors import InputError
 from openmocap.labels.labels_file import bind_labels
+from openmocap.labels.names import is_unnamed
 from openmocap.reconstruction.base import Reconstructor
 from openmocap.reconstruction.correspondence import Correspondence, Points3D
 from openmocap.settings import ReconstructionSettings, TracksSettings
@@ -182,7 +183,7 @@ class TrackingReconstructor(Reconstructor):
         markers = self._markers(points, frame)
         self._last_xyz = np.asarray(points.xyz, np.float64).reshape(-1, 3)
         if (self.namer is None and self.name_online
-                and any(not _unnamed(c) for c in tracks.columns)):
+                and any(not is_unnamed(c) for c in tracks.columns)):
             from openmocap.labels.naming import OnlineNamer
 
             self.namer = OnlineNamer([], self.marker_model, rate=self.rate or 100.0)  # a click
@@ -196,7 +197,7 @@ class TrackingReconstructor(Reconstructor):
         tracks = self.tracks
         assert tracks is not None and self.namer is not None
         wait = np.flatnonzero((frame.column < 0) & (frame.track >= 0))
-        rows = tracks._rows(frame.track[wait])
+        rows = tracks.rows(frame.track[wait])
         ok = rows >= 0
         wait, rows = wait[ok], rows[ok]
         wait = wait[tracks.confirmed[rows]]  # confirmed, waiting for a column
@@ -372,10 +373,6 @@ class TrackingReconstructor(Reconstructor):
             np.ascontiguousarray(points.residual, np.float64),
             np.ascontiguousarray(points.pois, np.int64), len(tracks.columns))
         return Markers3D(list(tracks.columns), xyz, residual, cameras)
-
-
-def _unnamed(name: str) -> bool:
-    return name[:1] == "M" and name[1:].isdigit()
 
 
 def _users(pois_of_camera: np.ndarray, n: int) -> np.ndarray:

@@ -312,6 +312,10 @@ class Tracks3D:
             self.n_cameras = n
             self.area = np.full((len(self.id), n), np.nan)
 
+    def rows(self, track_ids: np.ndarray) -> np.ndarray:
+        """Row of each track id in the state arrays (``id``, ``confirmed``...), -1 for none."""
+        return self._rows(np.asarray(track_ids, np.int64))
+
     def _rows(self, track_ids: np.ndarray) -> np.ndarray:
         """Row of each track id in the state arrays, -1 for -1 or a dead track."""
         if len(self.id) == 0 or len(track_ids) == 0:
