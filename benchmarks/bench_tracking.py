@@ -12,7 +12,7 @@ once tracking runs (the steady state; CPU time, since the machine is shared), th
 frame's time (correspondence from scratch, no priors), the split between correspondence,
 tracking and naming, and the cost per marker, so that the growth can be read off. Every
 marker is labelled at frame 10 (as frame-0 labels would), so that the live naming
-(:class:`~openmocap.labels.naming.OnlineNamer`) has tracks to give names back to as the
+(:class:`~openmocap.labels.live_naming.OnlineNamer`) has tracks to give names back to as the
 occlusions come and go; the last column is the offline naming pass of ``process``
 (:func:`~openmocap.labels.naming.name_table`) over the run's table, per frame. Goals: <= 1
 ms per frame for 8 cameras x 50 markers, correspondence + tracking + naming.

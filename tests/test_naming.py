@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from openmocap.labels.fit import Expectation, swapped_frames
+from openmocap.labels.live_naming import OnlineNamer
 from openmocap.labels.model import MarkerModel
-from openmocap.labels.naming import OnlineNamer, fragments, name_table, swapped_frames
+from openmocap.labels.naming import fragments, name_table
 from openmocap.motion.sources import default_motion, resample
 from openmocap.output.trc import read_trc
 
@@ -141,8 +143,6 @@ def test_a_swap_the_tracker_made_is_put_right() -> None:
         np.testing.assert_allclose(result.xyz[:, k], xyz[:, m], equal_nan=True)
     model = MarkerModel([])
     model.learn(names, xyz)
-    from openmocap.labels.naming import Expectation
-
     assert swapped_frames(table, a, b, Expectation.of(model)).sum() == 60
     assert not swapped_frames(xyz, a, b, Expectation.of(model)).any()
     assert F > 160

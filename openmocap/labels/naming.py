@@ -1,51 +1,40 @@
-"""Names that stick: re-identifying markers from a marker-set model, live and offline.
+"""Names that stick, offline: :func:`name_table` names a whole take's tracks again.
 
-A track that is not named yet (a marker back from an occlusion, a new track after a
-loss) is tested against every free name of the model (:mod:`~openmocap.labels.model`):
-name ``a`` fits when the track's distances to the named markers rigid with ``a`` (its
-segment) stay within tolerance of the model's, frame after frame
-(:func:`candidate_scores`). A name is taken only when exactly one name fits, on enough
-frames and partners, with almost no misfit (:func:`choose`); an ambiguous fit waits.
-
-:func:`name_table` does it for a whole take (``openmocap process``): the tracker's
-columns are cut into fragments (runs without a gap or a jump), the fragments the labels
-named seed the names, and fragments are named longest first, round after round, each
-name written over the fragment's whole extent -- a name found at frame k names the earlier
-frames too, and the fragments of one marker join in one column. The model is learned
-again from the take's own named data each round (a given model is the prior for the pairs
-the take has not shown yet). Fragments that keep naming the wrong partners are cut where
-the misfit starts and tried again (a swap). What no name fits is returned unnamed, except
-duplicates of named markers, blips and static points (reflections), which are dropped.
+``openmocap process`` runs it after tracking. The tracker's columns are cut into
+fragments (runs without a gap or a jump, :func:`fragments`); the fragments the labels
+named seed the names (or, with no labels, a model's reference pose matched to the
+tracks); then fragments are named longest first, round after round, by the tests of
+:mod:`~openmocap.labels.fit`, each name written over the fragment's whole extent -- a name
+found at frame k names the earlier frames too, and the fragments of one marker join in
+one column. The take's own named data teach the distances again each round (a given
+model is the prior for the pairs the take has not shown yet); a fragment that no longer
+fits its name loses it, two markers that fit better exchanged are swapped back, and runs
+that misfit their partners are cut off and tried again. A marker no name fits becomes a
+marker of its own (``M###``) that its other fragments join; duplicates of named markers,
+blips and static points (reflections) are dropped.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from openmocap.labels.fit import (
+    AGREE,
+    MAX_MISFIT,
+    Expectation,
+    candidate_scores,
+    choose,
+    distance_noise,
+    pair_row,
+    placed_where_expected,
+    robust_statistics,
+    swapped_frames,
+)
 from openmocap.labels.model import MarkerModel
 from openmocap.labels.names import UNNAMED
-from openmocap.reconstruction.rigid import rigid_fit
 
-FIT_SIGMAS = 4.0
-NOISE_MM = 1.0
-"""A distance fits within ``FIT_SIGMAS * sqrt(std^2 + NOISE_MM^2) + SLACK_MM`` of the model's
-mean (``std`` the pair's spread in the model; ``NOISE_MM`` the reconstruction's)."""
-SLACK_MM = 1.0
-RANGE_FRAMES = 50
-"""A pair seen together in this many frames also bounds the distance across joints: one
-outside ``[min - RANGE_MARGIN, max + RANGE_MARGIN]`` is a misfit."""
-RANGE_MARGIN = 0.15
-"""Of the pair's mean distance, at least ``RANGE_MIN_MM``."""
-RANGE_MIN_MM = 30.0
-MIN_FITS = 4
-"""A name needs this many fitting distances (frames x partners)..."""
-MAX_MISFIT = 0.1
-"""...no more than this fraction of frames out of a known range..."""
-AMBIGUITY = 3.0
-"""...and, when another name fits as many partners, this many times its fits."""
 SAMPLE_FRAMES = 48
 """Frames of a fragment compared (evenly spaced)."""
 JUMP_MM = 40.0
@@ -58,13 +47,9 @@ STATIC_S = 1.0
 BLIP_S = 0.1
 """Unnamed fragments shorter than this are blips (ghosts of a moment), dropped."""
 MAX_ROUNDS = 40
-PLACED_MM = 15.0
-SWAP_MARGIN = 3.0
 SWAP_FRAMES = 3
 """Two markers are swapped over a run of this many frames that fit better exchanged."""
 NEAR_MM = 400.0
-STRONG = 1.0
-"""A distance steady within this many times the noise while it turns is rigid for sure."""
 REFERENCE_S = 0.3
 MAX_UNNAMED = 200
 STAT_FRAMES = 300
@@ -74,280 +59,6 @@ LASTING_S = 0.5
 """The labels' first seconds, the reference a swap is told by."""
 SHORT_FRAMES = 10
 """Fragments shorter than this must fit closely to be named (see :func:`_tight`)."""
-RIGID_FRAMES = 50
-"""A pair is taken for rigid only after this many frames together..."""
-MOVE_MM = 20.0
-TURN = 0.2
-TRAVEL_MM = 300.0
-"""...over which the vector between them turned by ``TURN`` of its length (about 12 degrees)
-and at least ``MOVE_MM``, or the two travelled ``TRAVEL_MM`` together (a subject walking,
-hopping): the pose changed and the distance did not."""
-RIGID_MM = 4.0
-"""A pair whose distance spreads by at most this (standard deviation) is rigid."""
-AGREE = 0.9
-
-
-def _turned(moved: np.ndarray, distance: np.ndarray) -> np.ndarray:
-    """Whether a pair's vector turned enough (mm moved, at ``distance`` mm) to show it rigid."""
-    return (moved >= MOVE_MM) & (moved >= TURN * np.abs(distance))
-
-
-def tolerance(std: np.ndarray, noise_mm: float = NOISE_MM) -> np.ndarray:
-    """How far (mm) a distance may differ from a model mean of spread ``std`` (mm), measured
-    with noise ``noise_mm`` (standard deviation of a distance, mm)."""
-    return FIT_SIGMAS * np.sqrt(np.square(std) + noise_mm**2) + SLACK_MM
-
-
-def distance_noise(xyz: np.ndarray) -> float:
-    """The noise (mm) of a distance between two of the tracks ``xyz`` (F, n, 3) mm, at least
-    ``NOISE_MM``: from the median jitter of the tracks (a second difference of white noise
-    of deviation s has deviation sqrt(6) s per axis; a distance has sqrt(2) s)."""
-    if len(xyz) < 3:
-        return NOISE_MM
-    jitter = np.abs(xyz[2:] - 2 * xyz[1:-1] + xyz[:-2])
-    jitter = jitter[np.isfinite(jitter)]
-    if len(jitter) < 30:
-        return NOISE_MM
-    per_axis = float(np.median(jitter)) / 0.6745 / np.sqrt(6.0)  # median |N(0,1)| = 0.6745
-    return max(NOISE_MM, np.sqrt(2.0) * per_axis)
-
-
-@dataclass
-class Expectation:
-    """The model's distances as the tests use them: (K, K) arrays, mm.
-
-    ``candidate`` pairs kept their distance whenever seen together; ``confirmed`` ones did
-    so while moving (``MOVE_MM``), over ``RIGID_FRAMES`` or more: only a confirmed pair's
-    misfit counts against a name (a pair seen only while the subject stood still may still
-    turn out to cross a joint). ``low``/``high`` bound every pair seen long enough.
-    """
-
-    mean: np.ndarray
-    tol: np.ndarray
-    candidate: np.ndarray
-    confirmed: np.ndarray
-    low: np.ndarray
-    high: np.ndarray
-    n: np.ndarray
-    """Frames each pair was seen together (what its statistics rest on)."""
-    noise_mm: float = NOISE_MM
-    """The take's noise of a distance (:func:`distance_noise`)."""
-
-    def rows(self, names: np.ndarray) -> Expectation:
-        """The expectation of candidate names ``names`` only (rows; partners stay all): what
-        :func:`candidate_scores` and :func:`choose` need to weigh just those."""
-        return Expectation(self.mean[names], self.tol[names], self.candidate[names],
-                           self.confirmed[names], self.low[names], self.high[names],
-                           self.n[names], self.noise_mm)
-
-    @classmethod
-    def of(cls, model: MarkerModel, noise_mm: float = NOISE_MM) -> Expectation:
-        """From a model learned elsewhere (its rigid pairs are taken as confirmed)."""
-        mean, std = model.statistics()
-        moved = np.where(model.n >= RIGID_FRAMES, np.inf, 0.0)
-        return cls.build(model.n, mean, std, model.low, model.high, moved, noise_mm=noise_mm)
-
-
-    @classmethod
-    def of_table(cls, xyz: np.ndarray, prior: MarkerModel | None = None,
-                 min_frames: int = 20, noise_mm: float = NOISE_MM) -> Expectation:
-        """From named markers ``xyz`` (F, K, 3) mm (robust statistics); where they show a pair
-        in fewer than ``min_frames`` frames and a ``prior`` (same names) has it, the prior's."""
-        return cls.of_statistics(robust_statistics(xyz), prior, min_frames, noise_mm)
-
-    @classmethod
-    def of_statistics(cls, stats: tuple[np.ndarray, ...], prior: MarkerModel | None = None,
-                      min_frames: int = 20, noise_mm: float = NOISE_MM) -> Expectation:
-        """:meth:`of_table` from what :func:`robust_statistics` returned."""
-        n, mean, std, low, high, moved, travel = stats
-        if prior is not None:
-            pmean, pstd = prior.statistics()
-            use = (n < min_frames) & (prior.n > n)
-            mean, std = np.where(use, pmean, mean), np.where(use, pstd, std)
-            low, high = np.where(use, prior.low, low), np.where(use, prior.high, high)
-            # A pair the prior knows rigid needs no turn in this take to be confirmed (a
-            # pelvis hardly turns in a walk); it must still hold its distance here.
-            known = prior.rigid(RIGID_MM) & (prior.n >= RIGID_FRAMES)
-            n = np.where(use, prior.n, n)
-            ranged = prior.n >= RANGE_FRAMES
-            low = np.fmin(np.where(ranged, prior.low, np.nan), low)
-            high = np.fmax(np.where(ranged, prior.high, np.nan), high)
-        else:
-            ranged = known = np.zeros(n.shape, bool)
-        # The take's own ranges grow as it is named: only a prior's bound a pair.
-        low, high = np.where(ranged, low, -np.inf), np.where(ranged, high, np.inf)
-        return cls.build(n, mean, std, low, high, moved, known, travel, noise_mm)
-
-    @classmethod
-    def build(cls, n, mean, std, low, high, moved, known=None, travel=None,
-              noise_mm: float = NOISE_MM) -> Expectation:
-        """From pair statistics (see :func:`robust_statistics`); ``known`` pairs are rigid
-        whatever this take has shown of them yet (a prior's)."""
-        tol = tolerance(np.nan_to_num(std), noise_mm)
-        candidate = np.isfinite(mean) & (std <= RIGID_MM) & (n >= 2)
-        shown = _turned(moved, mean) | (False if travel is None else travel >= TRAVEL_MM)
-        confirmed = candidate & (((n >= RIGID_FRAMES) & shown)
-                                 | (False if known is None else known))
-        margin = np.maximum(RANGE_MIN_MM, RANGE_MARGIN * np.nan_to_num(mean))
-        ranged = n >= RANGE_FRAMES
-        low = np.where(ranged, low - margin, -np.inf)
-        high = np.where(ranged, high + margin, np.inf)
-        return cls(np.nan_to_num(mean, nan=-1e9), tol, candidate, confirmed, low, high,
-                   np.asarray(n), noise_mm)
-
-
-def robust_statistics(xyz: np.ndarray, max_frames: int = 1500) -> tuple[np.ndarray, ...]:
-    """Per pair of the columns of ``xyz`` (F, K, 3) mm: frames together, median distance, its
-    spread (the 5th to 95th percentile over 3.29, a Gaussian's standard deviation: a few wrong
-    samples do not widen it, a pair that moves only now and then still shows it), the 1st and
-    99th percentiles, how far (mm) the vector between them turned (the largest range of
-    one of its coordinates; 0 for a pair that only translated), and how far the two
-    travelled together (the same for their positions); each (K, K), NaN where never
-    together."""
-    x = xyz[::max(1, -(-len(xyz) // max_frames))]
-    K = x.shape[1]
-    shape = (K, K)
-    med, spread = np.full(shape, np.nan), np.full(shape, np.nan)
-    low, high = np.full(shape, np.nan), np.full(shape, np.nan)
-    moved, travel = np.zeros(shape), np.zeros(shape)
-    n = np.zeros(shape, np.int64)
-    if len(x) == 0 or K == 0:
-        return n, med, spread, low, high, moved, travel
-    seen = np.isfinite(x).all(axis=2)
-    for a in range(K):  # (F, K) at a time
-        (n[a], med[a], spread[a], low[a], high[a], moved[a],
-         travel[a]) = _pair_row(x, seen, a, seen[:, a])
-    np.fill_diagonal(med, np.nan)
-    return n, med, spread, low, high, moved, np.minimum(travel, travel.T)
-
-
-def _pair_row(x: np.ndarray, seen: np.ndarray, a: int, rows: np.ndarray
-              ) -> tuple[np.ndarray, ...]:
-    """:func:`robust_statistics` of marker ``a`` with every marker, over frames ``rows``:
-    (n, median, spread, low, high, turned, travel), each (K,)."""
-    K = x.shape[1]
-    n = np.zeros(K, np.int64)
-    med, spread = np.full(K, np.nan), np.full(K, np.nan)
-    low, high = np.full(K, np.nan), np.full(K, np.nan)
-    moved = np.zeros(K)
-    travel = np.zeros(K)
-    if rows.any():
-        xa = x[rows, a]
-        d = np.linalg.norm(xa[:, None, :] - x[rows], axis=2)  # NaN where not seen
-        n = np.isfinite(d).sum(axis=0)
-        has = n > 0
-        has[a] = False
-        if has.any():
-            q = _quantiles(d[:, has], n[has], (0.01, 0.05, 0.5, 0.95, 0.99))
-            med[has], spread[has] = q[2], (q[3] - q[1]) / 3.29
-            low[has], high[has] = q[0], q[4]
-            rel = xa[:, None, :] - x[rows][:, has]  # (R, k, 3), NaN where b not seen
-            both = np.isfinite(rel)
-            moved[has] = _span(rel, both)
-            travel[has] = _span(np.broadcast_to(xa[:, None, :], rel.shape), both)
-    return n, med, spread, low, high, moved, travel
-
-
-def _span(v: np.ndarray, use: np.ndarray) -> np.ndarray:
-    """(k,) the largest range of a coordinate of ``v`` (R, k, 3) over the rows ``use``."""
-    high = np.where(use, v, -np.inf).max(axis=0)
-    low = np.where(use, v, np.inf).min(axis=0)
-    return np.where(np.isfinite(high - low), high - low, 0.0).max(axis=1)
-
-
-def _quantiles(d: np.ndarray, n: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
-    """Quantiles ``qs`` of each column of ``d`` (R, k) over its ``n`` (k,) finite values,
-    nearest rank: (len(qs), k). (``np.nanpercentile`` loops over columns; this sorts once.)"""
-    ordered = np.sort(d, axis=0)  # NaN last
-    cols = np.arange(d.shape[1])
-    return np.stack([ordered[np.round(q * (n - 1)).astype(np.int64), cols] for q in qs])
-
-
-def candidate_scores(x: np.ndarray, named: np.ndarray, expect: Expectation
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """How well each name fits a track, partner by partner.
-
-    Parameters
-    ----------
-    x : (T, 3) mm, the track's samples (NaN rows allowed).
-    named : (T, K, 3) mm, the named markers at the same frames (NaN where none).
-
-    Returns
-    -------
-    fit, total : (A, K) for candidate name a and partner b (a candidate rigid pair): the
-        frames the distance fits, and the frames both were seen.
-    out : (A,) frames where a distance to some marker leaves the range the model knows.
-    turned : (K,) mm, how far the vector from each named marker to the track turned over
-        these frames (a distance that fits while it turns shows the pair rigid).
-    steady : (K,) mm, the standard deviation of the distance to each named marker.
-    """
-    rel_xyz = x[:, None, :] - named  # (T, K, 3)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN partners
-        turned = np.nan_to_num((np.nanmax(rel_xyz, axis=0) - np.nanmin(rel_xyz, axis=0)
-                                ).max(axis=1))
-    d = np.linalg.norm(rel_xyz, axis=2)  # (T, K)
-    ok = np.isfinite(d)
-    d = np.where(ok, d, 0.0)
-    rel = expect.candidate[:, None, :] & ok[None]  # (A, T, K)
-    gap = np.abs(d[None, :, :] - expect.mean[:, None, :])
-    fit = (rel & (gap <= expect.tol[:, None, :])).sum(axis=1)
-    total = rel.sum(axis=1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        steady = np.nan_to_num(np.nanstd(np.where(ok, d, np.nan), axis=0), nan=np.inf)  # (K,)
-    outside = ok[None] & ((d[None] < expect.low[:, None, :]) | (d[None] > expect.high[:, None, :]))
-    return fit, total, outside.any(axis=2).sum(axis=1), turned, steady
-
-
-def choose(fit: np.ndarray, total: np.ndarray, out: np.ndarray, turned: np.ndarray,
-           steady: np.ndarray, allowed: np.ndarray, expect: Expectation, frames: int,
-           span: int | None = None) -> int:
-    """The one name that fits (index), or -1 while none or more than one does.
-
-    A partner agrees when the distance fitted in at least ``AGREE`` of three or more frames,
-    a confirmed one disagrees when it fitted in fewer than half; a name needs more partners
-    agreeing than disagreeing (two, or one confirmed and none against, over a longer fit),
-    and no range left in more than ``MAX_MISFIT`` of the frames.
-    """
-    enough = total >= 3
-    frac = np.where(enough, fit / np.maximum(total, 1), 0.0)
-    agree = enough & (frac >= AGREE)
-    # A partner that does not fit speaks against a name only if what the model knows of
-    # the pair rests on as many frames as the track spans: a longer track that keeps
-    # its distance elsewhere shows the pair not rigid after all (a head nods on the neck).
-    disagree = (expect.candidate & enough & (frac < 0.5)
-                & (expect.n >= (frames if span is None else span)))
-    # A confirmed one is against when the distance to it holds steady, but at another
-    # length; one that wanders says the pair was not rigid after all.
-    against = (disagree & expect.confirmed & (steady[None, :] <= expect.tol)).sum(axis=1)
-    n_agree = agree.sum(axis=1)
-    fits = (fit * agree).sum(axis=1)
-    shown = _turned(turned[None, :], expect.mean)
-    sure = (agree & (expect.confirmed | shown)).any(axis=1)
-    # The track itself shows a partner rigid beyond doubt: the distance held to the noise
-    # while the pair turned (a knee on its hip, whatever a standing start taught the rest).
-    # One partner alone names a marker only so (a distance that merely matches says little:
-    # a thumb can sit at the wrist's distance from the elbow).
-    held = (turned >= MOVE_MM) & (steady <= STRONG * expect.noise_mm)  # (K,)
-    strong = (agree & held[None, :]).any(axis=1)
-    doubt = disagree.sum(axis=1)  # partners that may be rigid and do not fit
-    veto = (against >= n_agree) | (out > MAX_MISFIT * frames)
-    # Two distances leave a circle of places, where a neighbour of the marker may sit: with
-    # more partners in view, a name needs three, and more agreeing than doubting.
-    visible = (expect.candidate & enough).sum(axis=1)
-    several = (n_agree >= np.minimum(3, visible)) & (n_agree >= 2) & (n_agree > doubt)
-    good = allowed & ~veto & sure & ((several & (fits >= MIN_FITS))
-                                     | ((against == 0) & strong & (fits >= 3 * MIN_FITS)))
-    if not good.any():
-        return -1
-    idx = np.flatnonzero(good)
-    ranked = idx[np.lexsort((-fits[idx], -n_agree[idx]))]
-    if len(ranked) > 1:
-        best, second = ranked[0], ranked[1]
-        if not (n_agree[best] > n_agree[second] or fits[best] >= AMBIGUITY * fits[second]):
-            return -1
-    return int(ranked[0])
 
 
 @dataclass
@@ -542,7 +253,7 @@ def name_table(
                     continue
                 rows = seen[:, fr.name].copy()
                 rows[-(-fr.start // step):-(-fr.stop // step)] = False
-                row = _pair_row(Ps, seen, fr.name, rows)
+                row = pair_row(Ps, seen, fr.name, rows)
                 without = tuple(np.array(s_) for s_ in stats)
                 for full, part in zip(without, row, strict=True):
                     full[fr.name] = part
@@ -658,49 +369,6 @@ def _static(xyz: np.ndarray, fr: Fragment, rate: float) -> bool:
     return len(fr) >= STATIC_S * rate and float(np.ptp(x, axis=0).max()) <= 2 * STATIC_MM
 
 
-def placed_where_expected(x: np.ndarray, frames: np.ndarray, a: int, P: np.ndarray,
-                          expect: Expectation) -> bool:
-    """Whether samples ``x`` (T, 3) mm at ``frames`` (T,) sit where marker ``a``'s segment
-    puts it: the rigid motion of ``a``'s rigid partners from the nearest frame in which
-    ``a`` and three or more of them were named (``P`` (F, K, 3)) carries ``a`` there within
-    ``PLACED_MM`` (median over the frames it can be told; partners from :func:`_segment`).
-    Distances alone leave a mirror image, and a hand resting on the hip keeps the hip's
-    distances for a while."""
-    partners = _segment(x, P[frames], a, expect)
-    if len(partners) < 3:
-        return True
-    have = np.isfinite(P[:, partners]).all(axis=2)  # (F, p)
-    refs = np.flatnonzero(np.isfinite(P[:, a]).all(axis=1) & (have.sum(axis=1) >= 3))
-    refs = refs[(refs < frames.min()) | (refs > frames.max())]  # not the samples' own frames
-    if len(refs) == 0:
-        return True
-    pos = np.clip(np.searchsorted(refs, frames), 1, len(refs)) - 1
-    after = np.minimum(pos + 1, len(refs) - 1)
-    r = np.where(np.abs(refs[after] - frames) < np.abs(refs[pos] - frames), refs[after],
-                 refs[pos])
-    w = (have[r] & have[frames]).astype(np.float64)
-    R, t, S = rigid_fit(P[r][:, partners], P[frames][:, partners], w)
-    told = (w.sum(axis=1) >= 3) & (S[:, 1] >= 0.05 * np.maximum(S[:, 0], 1e-12))
-    if not told.any():
-        return True
-    guess = np.einsum("tij,tj->ti", R, P[r, a]) + t
-    return bool(np.median(np.linalg.norm(x - guess, axis=1)[told]) <= PLACED_MM)
-
-
-def _segment(x: np.ndarray, named: np.ndarray, a: int, expect: Expectation) -> np.ndarray:
-    """Partners of ``a`` whose distances the samples keep, and that are rigid with each
-    other (one segment: a knee's thigh and shin partners are not), best kept first."""
-    d = np.linalg.norm(x[:, None, :] - named, axis=2)  # (T, K)
-    ok = np.isfinite(d)
-    fits = (ok & (np.abs(np.where(ok, d, 0.0) - expect.mean[a]) <= expect.tol[a])).sum(axis=0)
-    agree = expect.candidate[a] & (ok.sum(axis=0) >= 3) & (fits >= AGREE * ok.sum(axis=0))
-    chosen: list[int] = []
-    for b in np.flatnonzero(agree)[np.argsort(-fits[agree])].tolist():
-        if all(expect.candidate[b, c] for c in chosen):
-            chosen.append(b)
-    return np.array(chosen, np.int64)
-
-
 def _sample(fr: Fragment) -> np.ndarray:
     return np.unique(np.linspace(fr.start, fr.stop - 1, min(len(fr), SAMPLE_FRAMES)
                                  ).round().astype(np.int64))
@@ -776,30 +444,6 @@ def _tight(x: np.ndarray, named: np.ndarray, a: int, expect: Expectation) -> boo
     return bool(per_partner.max() <= 0.5)
 
 
-def swapped_frames(P: np.ndarray, a: int, b: int, expect: Expectation) -> np.ndarray:
-    """(F,) bool: frames where named markers ``a`` and ``b`` (columns of ``P`` (F, K, 3) mm)
-    fit their rigid partners better with their names exchanged -- by at least
-    ``SWAP_MARGIN`` tolerances over all the distances, and by half (two markers the tracker
-    swapped as they passed each other)."""
-    both = np.isfinite(P[:, a]).all(axis=1) & np.isfinite(P[:, b]).all(axis=1)
-    near = expect.candidate[a] | expect.candidate[b]
-    near[[a, b]] = False
-    others = np.flatnonzero(near)
-    if not both.any() or len(others) == 0:
-        return np.zeros(len(P), bool)
-    da = np.linalg.norm(P[:, a, None, :] - P[:, others], axis=2)  # (F, c)
-    db = np.linalg.norm(P[:, b, None, :] - P[:, others], axis=2)
-
-    def misfit(d: np.ndarray, k: int) -> np.ndarray:
-        use = expect.candidate[k, others]
-        gap = np.abs(d - expect.mean[k, others]) / np.maximum(expect.tol[k, others], 1e-9)
-        return np.where(np.isfinite(gap) & use, np.minimum(gap, 10.0), 0.0).sum(axis=1)
-
-    keep = misfit(da, a) + misfit(db, b)
-    swap = misfit(da, b) + misfit(db, a)
-    return both & (keep - swap >= SWAP_MARGIN) & (swap <= 0.5 * keep)
-
-
 def _fix_swaps(frags, P, owner, expect, assign, unassign, split) -> bool:
     """Exchange the names of two named markers over each run of ``SWAP_FRAMES`` or more
     frames where they fit better swapped (:func:`swapped_frames`). True when any were."""
@@ -867,111 +511,3 @@ def _cut_misfits(xyz, frags, P, owner, expect, assign, unassign) -> bool:
                 assign(j, a)
         changed = True
     return changed
-
-
-class OnlineNamer:
-    """Re-identification while a take runs: unnamed columns take a model name once they fit.
-
-    Each frame (:meth:`step`) it is given every output column's position; it keeps a window
-    of the named markers' positions (every ``every``-th frame, the last ``window``) to learn
-    the take's distances from, as :func:`name_table` does, over a ``prior`` model if any,
-    and for each unnamed column seen, its last ``SAMPLE_FRAMES`` samples beside the named
-    markers of the same frames. A column whose samples fit one free name (:func:`choose`)
-    is returned to be named.
-    """
-
-    def __init__(self, names: list[str], prior: MarkerModel | None = None, *,
-                 every: int = 5, window: int = 200, refresh: int = 100,
-                 rate: float = 100.0) -> None:
-        self.names = list(names)
-        if prior is not None:
-            self.names += [n for n in prior.names if n not in self.names]
-        self.index = {n: k for k, n in enumerate(self.names)}
-        self.prior = None if prior is None else prior.reindexed(self.names)
-        K = len(self.names)
-        self.history = np.full((window, K, 3), np.nan)
-        self.every, self.refresh = every, refresh
-        self.frame = 0
-        self.kept = 0
-        self.expect: Expectation | None = None
-        self.samples: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
-        self.age: dict[tuple[int, int], int] = {}
-        self.lived: dict[str, int] = {}
-        self.lasting = max(1, round(LASTING_S * rate))
-
-    def step(self, columns: list[str], xyz: np.ndarray, waiting: np.ndarray | None = None,
-             waiting_xyz: np.ndarray | None = None) -> tuple[dict[int, str], dict[int, str]]:
-        """Columns ``columns`` at ``xyz`` (n, 3) mm this frame (NaN: not seen), and the tracks
-        ``waiting`` (w,) for a column at ``waiting_xyz`` (w, 3) mm: which unnamed columns
-        (column -> name) and which waiting tracks (track id -> name) to name now."""
-        # A label given while running (a click) is a name from now on; so is an unnamed
-        # column once it has lived ``LASTING_S``: a marker outside the labels, whose track
-        # should take its column back after an occlusion as a labelled one does.
-        for c, ok in zip(columns, np.isfinite(xyz).all(axis=1), strict=True):
-            if ok and c not in self.index and UNNAMED.fullmatch(c):
-                self.lived[c] = self.lived.get(c, 0) + 1
-        new = [c for c in columns if c not in self.index and (
-            not UNNAMED.fullmatch(c) or self.lived.get(c, 0) >= self.lasting)]
-        if new:
-            self.names += new
-            self.index = {n: k for k, n in enumerate(self.names)}
-            pad = np.full(self.history.shape[:1] + (len(new), 3), np.nan)
-            self.history = np.concatenate([self.history, pad], axis=1)
-            if self.prior is not None:
-                self.prior = self.prior.reindexed(self.names)
-            self.expect = None
-            self.samples.clear()
-        K = len(self.names)
-        model_k = np.array([self.index.get(c, -1) for c in columns], np.int64)
-        is_label = np.array([not UNNAMED.fullmatch(n) for n in self.names], bool)
-        named_cols = np.flatnonzero(model_k >= 0)
-        Y = np.full((K, 3), np.nan)
-        Y[model_k[named_cols]] = xyz[named_cols]
-        if self.frame % self.every == 0:
-            self.history[self.kept % len(self.history)] = Y
-            self.kept += 1
-        if self.expect is None or self.frame % self.refresh == 0:
-            self.expect = Expectation.of_table(self.history[:min(self.kept, len(self.history))],
-                                               self.prior)
-        self.frame += 1
-        seen = np.isfinite(xyz).all(axis=1)
-        taken = np.isfinite(Y).all(axis=1)
-        out: dict[int, str] = {}
-        tracks: dict[int, str] = {}
-        unnamed = np.array([bool(UNNAMED.fullmatch(c)) for c in columns], bool)
-        keys = [(0, c, xyz[c]) for c in np.flatnonzero(seen & unnamed).tolist()]
-        if waiting is not None and waiting_xyz is not None:
-            keys += [(1, int(t), waiting_xyz[i]) for i, t in enumerate(np.asarray(waiting))]
-        alive = set()
-        tellable = self.expect.candidate.any(axis=1)
-        for kind, c, point in keys:
-            alive.add((kind, c))
-            buf = self.samples.setdefault((kind, c), [])
-            buf.append((np.array(point, np.float64), Y))
-            self.age[(kind, c)] = age = self.age.get((kind, c), 0) + 1
-            if len(buf) > SAMPLE_FRAMES:
-                del buf[0]
-            # Tested at 3, 6, 12, 24 samples, then every SAMPLE_FRAMES / 2: a track that
-            # fits no name costs little however long it runs.
-            if not (age in (3, 6, 12, 24) or (age > 24 and age % (SAMPLE_FRAMES // 2) == 0)):
-                continue
-            x = np.array([b[0] for b in buf])
-            named = np.array([b[1] for b in buf])
-            free = ~taken & ~(np.isfinite(named).all(axis=2).any(axis=0)) & tellable
-            if kind == 0:  # an unnamed column may take a label, not another column's name
-                free &= is_label
-            cand = np.flatnonzero(free)  # the names no track has now: usually a few
-            if len(cand) == 0:
-                continue
-            sub = self.expect.rows(cand)
-            fit, total, outside, turned, steady = candidate_scores(x, named, sub)
-            k = choose(fit, total, outside, turned, steady, np.ones(len(cand), bool), sub,
-                       len(buf))
-            if k >= 0:
-                a = int(cand[k])
-                (tracks if kind else out)[c] = self.names[a]
-                taken[a] = True
-        for key in [key for key in self.samples if key not in alive]:
-            del self.samples[key]  # a run's samples: gone with it
-            self.age.pop(key, None)
-        return out, tracks

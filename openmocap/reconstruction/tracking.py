@@ -14,7 +14,7 @@ marker is seen by one camera only) is followed in its camera, while
 nothing else comes near it, until a track's point uses it.
 
 Names stick: once anything is labelled (or a ``marker_model`` is given), an
-:class:`~openmocap.labels.naming.OnlineNamer` tests every unnamed track against the
+:class:`~openmocap.labels.live_naming.OnlineNamer` tests every unnamed track against the
 marker set each frame and gives it the label it fits -- a marker back from an occlusion
 takes its name again, live. A marker-set template names the tracks afterwards
 (``process --template``, :func:`~openmocap.labels.template.label_table`); ``process``
@@ -146,7 +146,7 @@ class TrackingReconstructor(Reconstructor):
         self.namer = None
         self._log = []
         if self.name_online and (names or self.marker_model is not None):
-            from openmocap.labels.naming import OnlineNamer
+            from openmocap.labels.live_naming import OnlineNamer
 
             self.namer = OnlineNamer(list(names or []), self.marker_model, rate=self.rate)
             self.tracks.hold = round(HOLD_S * self.rate)
@@ -184,7 +184,7 @@ class TrackingReconstructor(Reconstructor):
         self._last_xyz = np.asarray(points.xyz, np.float64).reshape(-1, 3)
         if (self.namer is None and self.name_online
                 and any(not is_unnamed(c) for c in tracks.columns)):
-            from openmocap.labels.naming import OnlineNamer
+            from openmocap.labels.live_naming import OnlineNamer
 
             self.namer = OnlineNamer([], self.marker_model, rate=self.rate or 100.0)  # a click
             tracks.hold = round(HOLD_S * (self.rate or 100.0))

@@ -1,0 +1,120 @@
+"""Names that stick, live: :class:`OnlineNamer` gives returning tracks their names as
+frames come (the application, ``openmocap capture``), by the tests of
+:mod:`~openmocap.labels.fit`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from openmocap.labels.fit import Expectation, candidate_scores, choose
+from openmocap.labels.model import MarkerModel
+from openmocap.labels.names import UNNAMED
+from openmocap.labels.naming import LASTING_S, SAMPLE_FRAMES
+
+
+class OnlineNamer:
+    """Re-identification while a take runs: unnamed columns take a model name once they fit.
+
+    Each frame (:meth:`step`) it is given every output column's position; it keeps a window
+    of the named markers' positions (every ``every``-th frame, the last ``window``) to learn
+    the take's distances from, as :func:`name_table` does, over a ``prior`` model if any,
+    and for each unnamed column seen, its last ``SAMPLE_FRAMES`` samples beside the named
+    markers of the same frames. A column whose samples fit one free name (:func:`choose`)
+    is returned to be named.
+    """
+
+    def __init__(self, names: list[str], prior: MarkerModel | None = None, *,
+                 every: int = 5, window: int = 200, refresh: int = 100,
+                 rate: float = 100.0) -> None:
+        self.names = list(names)
+        if prior is not None:
+            self.names += [n for n in prior.names if n not in self.names]
+        self.index = {n: k for k, n in enumerate(self.names)}
+        self.prior = None if prior is None else prior.reindexed(self.names)
+        K = len(self.names)
+        self.history = np.full((window, K, 3), np.nan)
+        self.every, self.refresh = every, refresh
+        self.frame = 0
+        self.kept = 0
+        self.expect: Expectation | None = None
+        self.samples: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.age: dict[tuple[int, int], int] = {}
+        self.lived: dict[str, int] = {}
+        self.lasting = max(1, round(LASTING_S * rate))
+
+    def step(self, columns: list[str], xyz: np.ndarray, waiting: np.ndarray | None = None,
+             waiting_xyz: np.ndarray | None = None) -> tuple[dict[int, str], dict[int, str]]:
+        """Columns ``columns`` at ``xyz`` (n, 3) mm this frame (NaN: not seen), and the tracks
+        ``waiting`` (w,) for a column at ``waiting_xyz`` (w, 3) mm: which unnamed columns
+        (column -> name) and which waiting tracks (track id -> name) to name now."""
+        # A label given while running (a click) is a name from now on; so is an unnamed
+        # column once it has lived ``LASTING_S``: a marker outside the labels, whose track
+        # should take its column back after an occlusion as a labelled one does.
+        for c, ok in zip(columns, np.isfinite(xyz).all(axis=1), strict=True):
+            if ok and c not in self.index and UNNAMED.fullmatch(c):
+                self.lived[c] = self.lived.get(c, 0) + 1
+        new = [c for c in columns if c not in self.index and (
+            not UNNAMED.fullmatch(c) or self.lived.get(c, 0) >= self.lasting)]
+        if new:
+            self.names += new
+            self.index = {n: k for k, n in enumerate(self.names)}
+            pad = np.full(self.history.shape[:1] + (len(new), 3), np.nan)
+            self.history = np.concatenate([self.history, pad], axis=1)
+            if self.prior is not None:
+                self.prior = self.prior.reindexed(self.names)
+            self.expect = None
+            self.samples.clear()
+        K = len(self.names)
+        model_k = np.array([self.index.get(c, -1) for c in columns], np.int64)
+        is_label = np.array([not UNNAMED.fullmatch(n) for n in self.names], bool)
+        named_cols = np.flatnonzero(model_k >= 0)
+        Y = np.full((K, 3), np.nan)
+        Y[model_k[named_cols]] = xyz[named_cols]
+        if self.frame % self.every == 0:
+            self.history[self.kept % len(self.history)] = Y
+            self.kept += 1
+        if self.expect is None or self.frame % self.refresh == 0:
+            self.expect = Expectation.of_table(self.history[:min(self.kept, len(self.history))],
+                                               self.prior)
+        self.frame += 1
+        seen = np.isfinite(xyz).all(axis=1)
+        taken = np.isfinite(Y).all(axis=1)
+        out: dict[int, str] = {}
+        tracks: dict[int, str] = {}
+        unnamed = np.array([bool(UNNAMED.fullmatch(c)) for c in columns], bool)
+        keys = [(0, c, xyz[c]) for c in np.flatnonzero(seen & unnamed).tolist()]
+        if waiting is not None and waiting_xyz is not None:
+            keys += [(1, int(t), waiting_xyz[i]) for i, t in enumerate(np.asarray(waiting))]
+        alive = set()
+        tellable = self.expect.candidate.any(axis=1)
+        for kind, c, point in keys:
+            alive.add((kind, c))
+            buf = self.samples.setdefault((kind, c), [])
+            buf.append((np.array(point, np.float64), Y))
+            self.age[(kind, c)] = age = self.age.get((kind, c), 0) + 1
+            if len(buf) > SAMPLE_FRAMES:
+                del buf[0]
+            # Tested at 3, 6, 12, 24 samples, then every SAMPLE_FRAMES / 2: a track that
+            # fits no name costs little however long it runs.
+            if not (age in (3, 6, 12, 24) or (age > 24 and age % (SAMPLE_FRAMES // 2) == 0)):
+                continue
+            x = np.array([b[0] for b in buf])
+            named = np.array([b[1] for b in buf])
+            free = ~taken & ~(np.isfinite(named).all(axis=2).any(axis=0)) & tellable
+            if kind == 0:  # an unnamed column may take a label, not another column's name
+                free &= is_label
+            cand = np.flatnonzero(free)  # the names no track has now: usually a few
+            if len(cand) == 0:
+                continue
+            sub = self.expect.rows(cand)
+            fit, total, outside, turned, steady = candidate_scores(x, named, sub)
+            k = choose(fit, total, outside, turned, steady, np.ones(len(cand), bool), sub,
+                       len(buf))
+            if k >= 0:
+                a = int(cand[k])
+                (tracks if kind else out)[c] = self.names[a]
+                taken[a] = True
+        for key in [key for key in self.samples if key not in alive]:
+            del self.samples[key]  # a run's samples: gone with it
+            self.age.pop(key, None)
+        return out, tracks
