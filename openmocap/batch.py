@@ -256,12 +256,19 @@ def finish_chunks(take: Path, output: Path, options: BatchOptions, *chunks) -> T
                            for c in chunks],
                           first.labelled)
         summary = RunSummary(len(stitched.xyz), chunk_seconds)
+        measure = None
+        if first.labelled and all(c.pois is not None for c in chunks):
+            # Each frame's POIs from the chunk that gives the take that frame.
+            pois = list(first.pois)
+            for c in chunks[1:]:
+                pois = pois[:c.start - first.start] + list(c.pois)
+            measure = (pois, first.calibration, options.settings or Settings())
         result = write_markers(
             stitched.names, stitched.xyz, stitched.residual, output, summary, first.cameras,
             sum(c.decode_seconds for c in chunks), fmt=options.fmt, rate=first.rate,
             units=first.units, n_cameras=first.n_cameras, labelled=set(first.labelled),
             skeleton=skeleton, template=template, fill_gaps=options.fill_gaps,
-            naming=(None, None) if first.labelled else None,
+            naming=(None, None) if first.labelled else None, measure=measure,
         )
     except Exception as err:
         return TakeReport(take, output, FAILED, seconds=chunk_seconds, error=_one_line(err, take))

@@ -175,7 +175,16 @@ def process_take(
     core.name_online = False
     offline = labeller_template is not None or fill_gaps is not None or naming
     total = len(cameras[0])
-    callback = None if on_frame is None else (lambda i, markers, views: on_frame(i + 1, total))
+    seen_pois: list[list[np.ndarray]] = []
+
+    def each_frame(i: int, markers: Markers3D, views: list) -> None:
+        if naming:  # kept for looking again (reconstruction/refind.py)
+            seen_pois.append([np.array(v.pois.xy, np.float64) for v in views])
+        if on_frame is not None:
+            on_frame(i + 1, total)
+
+    callback = each_frame if naming or on_frame is not None else None
+
     if not offline:
         writer = make_writer(fmt, output, core.names, take.rate, rig.units, skeleton)
         residuals = _ResidualMean(output, core.names, take.rate, rig.units)
@@ -196,7 +205,8 @@ def process_take(
         names, xyz, residual, output, summary, len(cameras), decode, fmt=fmt, rate=take.rate,
         units=rig.units, n_cameras=len(rig), labelled=set(label_names(clicks)),
         skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps,
-        naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by)
+        naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by,
+        measure=(seen_pois, core.calibration, settings) if naming else None)
 
 
 def write_markers(
@@ -219,6 +229,7 @@ def write_markers(
     naming: tuple | None = None,
     unnamed: str = "keep",
     seen_by: np.ndarray | None = None,
+    measure: tuple | None = None,
 ) -> ProcessResult:
     """The offline end of :func:`process_take`: name from ``template``, fill gaps, write.
 
@@ -227,7 +238,9 @@ def write_markers(
     (a template leaves them alone), ``n_cameras`` the rig's cameras. ``naming`` is
     ``(model or None, its path)``: name the tracks from the labels and the model
     (``unnamed``: keep or drop what neither names). ``seen_by`` (F, n, C) bool: the
-    cameras that saw each sample (None: not known).
+    cameras that saw each sample (None: not known). ``measure`` is ``(POIs of each
+    frame, calibration, settings)``: the named markers are looked for again in their gaps
+    (:func:`~openmocap.reconstruction.refind.refind`).
     """
     labeller_template = template
     warnings: list[str] = []
@@ -237,8 +250,24 @@ def write_markers(
         names, xyz, residual, seen_by = _name_from_template(
             names, xyz, residual, seen_by, labelled, labeller_template, warnings)
     if naming is not None:
+        from openmocap.labels.names import is_unnamed
+
         names, xyz, residual, seen_by = _name_from_model(
-            names, xyz, residual, seen_by, labelled, naming, unnamed, rate, units, warnings)
+            names, xyz, residual, seen_by, labelled, naming, "keep", rate, units, warnings)
+        named = np.array([j for j, n in enumerate(names) if not is_unnamed(n)], np.int64)
+        if measure is not None and len(measure[0]) == len(xyz):
+            from openmocap.reconstruction.refind import refind
+            from openmocap.reconstruction.tracking import MM_PER_UNIT
+
+            pois, calibration, settings = measure
+            mm = MM_PER_UNIT.get(units, 1.0)
+            refind(xyz, residual, seen_by, named, pois, calibration,
+                   gate=REFIND_GATE_MM / mm,
+                   max_residual_px=settings.reconstruction.max_residual_px,
+                   fits=_keeps_its_distances(xyz[:, named] * mm, named, mm))
+        if unnamed == "drop":
+            names = [names[j] for j in named]
+            xyz, residual, seen_by = xyz[:, named], residual[:, named], seen_by[:, named]
     mask = np.zeros(xyz.shape[:2], bool)
     gaps = []
     if fill_gaps is not None:
@@ -276,6 +305,8 @@ def write_markers(
     return ProcessResult(output, summary, cameras, decode_seconds, warnings, sidecar, mean)
 
 
+REFIND_GATE_MM = 15.0
+"""A marker looked for again in a gap is kept within this of where it was heading."""
 MIN_MODEL_FIT = 0.25
 """A model of which fewer of the markers are found in a take is another marker set's."""
 
@@ -308,6 +339,27 @@ def _name_from_model(names: list[str], xyz: np.ndarray, residual: np.ndarray,
     cams = np.take_along_axis(cameras, np.maximum(src, 0)[..., None], axis=1) & (src >= 0)[
         ..., None]
     return result.names, result.xyz / mm, np.where(src >= 0, picked, np.nan), cams
+
+
+def _keeps_its_distances(named_xyz: np.ndarray, columns: np.ndarray, mm: float):
+    """``fits(frame, column, point)`` for :func:`~openmocap.reconstruction.refind.refind`: a
+    point measured in a gap must keep the take's distances to its confirmed rigid partners
+    seen in that frame (one at least)."""
+    from openmocap.labels.fit import Expectation
+
+    expect = Expectation.of_table(named_xyz)
+    where = {int(c): k for k, c in enumerate(columns)}
+
+    def fits(frame: int, column: int, point: np.ndarray) -> bool:
+        a = where[column]
+        others = named_xyz[frame]
+        use = expect.confirmed[a] & np.isfinite(others).all(axis=1)
+        if not use.any():
+            return False
+        d = np.linalg.norm(others[use] - point * mm, axis=1)
+        return bool((np.abs(d - expect.mean[a, use]) <= expect.tol[a, use]).all())
+
+    return fits
 
 
 def _seeds_from_model(model, xyz: np.ndarray, warnings: list[str]) -> dict[int, str]:
@@ -350,6 +402,10 @@ class TakeChunk:
     fill: tuple[np.ndarray, ...] | None = None
     """The points of tracks before they had a column, for the stitched take (see
     :attr:`openmocap.reconstruction.stitch.Chunk.fill`)."""
+    pois: list[list[np.ndarray]] | None = None
+    """Each frame's POIs per camera, for looking again at the named markers' gaps."""
+    calibration: Calibration | None = None
+    """The rig in the order of ``pois``' cameras."""
 
 
 def take_frames(take_path: str | Path, rate: float | None = None) -> int:
@@ -394,7 +450,12 @@ def process_chunk(
     core.name_online = False
     core.keep_tentative = naming
     collector = _Collector(take.path, core.names, take.rate, rig.units)
-    summary = core.run([collector])
+    seen_pois: list[list[np.ndarray]] = []
+
+    def each_frame(i: int, markers: Markers3D, views: list) -> None:
+        seen_pois.append([np.array(v.pois.xy, np.float64) for v in views])
+
+    summary = core.run([collector], each_frame if naming else None)
     names, xyz, residual = collector.table()
     fill = None
     if naming and isinstance(core.reconstructor, TrackingReconstructor):
@@ -402,7 +463,8 @@ def process_chunk(
     decode = sum(c.decode_seconds for c in cameras)
     return TakeChunk(start, start + len(xyz), names, xyz, residual, summary, len(cameras),
                      decode, take.rate, rig.units, len(rig), label_names(clicks),
-                     collector.born(), fill)
+                     collector.born(), fill, seen_pois if naming else None,
+                     core.calibration if naming else None)
 
 
 class _RangeCamera(PlaybackCamera):

@@ -54,7 +54,7 @@ REFERENCE_S = 0.3
 MAX_UNNAMED = 200
 STAT_FRAMES = 300
 """The pair statistics of a long take are taken over this many frames of it, evenly."""
-LASTING_S = 0.5
+LASTING_S = 0.15
 """An unnamed column seen this long is a marker of its own (live)."""
 """The labels' first seconds, the reference a swap is told by."""
 SHORT_FRAMES = 10
