@@ -88,24 +88,8 @@ def run(n_markers: int, n_frames: int, n_cameras: int, rate: float = 100.0) -> d
     rec.start(rate, settings.tracks, labels)
     names = [c.name for c in rig.cameras]
     total, corr, cpu, naming = [], [], [], []
-    find = rec.correspondence.find
-    step = rec.namer.step
-
-    def timed_step(*args, **kwargs):
-        t0 = time.process_time()
-        out = step(*args, **kwargs)
-        naming.append(time.process_time() - t0)
-        return out
-
-    rec.namer.step = timed_step  # type: ignore[method-assign]
-
-    def timed_find(*args, **kwargs):
-        t0 = time.process_time()
-        out = find(*args, **kwargs)
-        corr.append(time.process_time() - t0)
-        return out
-
-    rec.correspondence.find = timed_find  # type: ignore[method-assign]
+    rec.correspondence.find = _timed(rec.correspondence.find, corr)  # type: ignore
+    rec.namer.step = _timed(rec.namer.step, naming)  # type: ignore
     table = []
     for f, pois in enumerate(frames):
         views = [CameraView(n, f, f / rate, p) for n, p in zip(names, pois, strict=True)]
@@ -135,6 +119,17 @@ def run(n_markers: int, n_frames: int, n_cameras: int, rate: float = 100.0) -> d
         "columns": len(markers.names),
         "seen": int(seen),
     }
+
+
+def _timed(function, into: list[float]):
+    """``function``, appending the CPU seconds of each call to ``into``."""
+    def timed(*args, **kwargs):
+        t0 = time.process_time()
+        out = function(*args, **kwargs)
+        into.append(time.process_time() - t0)
+        return out
+
+    return timed
 
 
 def _offline_naming(table: list[tuple[list[str], np.ndarray]], labels: list[str],
