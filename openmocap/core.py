@@ -100,11 +100,11 @@ class Core:
         """A marker-set model each run gives its reconstructor (as ``marker_model``), to name
         the tracks by (the session's, learned live or loaded); None gives none."""
         self.keep_tentative = False
+        """Offline runs: the tracks reconstructor keeps what it needs to
+        :meth:`~openmocap.reconstruction.tracking.TrackingReconstructor.backfill`."""
         self.name_online = True
         """Live runs name tracks from the marker set as they come; ``process`` names the
         whole take afterwards instead."""
-        """Offline runs: the tracks reconstructor keeps what it needs to
-        :meth:`~openmocap.reconstruction.tracking.TrackingReconstructor.backfill`."""
         self.signals = Signals()
         self.capture: CaptureController | None = None
         self.videos: list[VideoController] = []

@@ -175,11 +175,11 @@ def process_take(
     core.name_online = False
     offline = labeller_template is not None or fill_gaps is not None or naming
     total = len(cameras[0])
-    seen_pois: list[list[np.ndarray]] = []
+    seen_pois = _PoiRecord()  # for looking again (reconstruction/refind.py)
 
     def each_frame(i: int, markers: Markers3D, views: list) -> None:
-        if naming:  # kept for looking again (reconstruction/refind.py)
-            seen_pois.append([np.array(v.pois.xy, np.float64) for v in views])
+        if naming:
+            seen_pois(i, markers, views)
         if on_frame is not None:
             on_frame(i + 1, total)
 
@@ -206,7 +206,7 @@ def process_take(
         units=rig.units, n_cameras=len(rig), labelled=set(label_names(clicks)),
         skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps,
         naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by,
-        measure=(seen_pois, core.calibration, settings) if naming else None)
+        measure=(seen_pois.frames, core.calibration, settings) if naming else None)
 
 
 def write_markers(
@@ -253,7 +253,7 @@ def write_markers(
         from openmocap.labels.names import is_unnamed
 
         names, xyz, residual, seen_by = _name_from_model(
-            names, xyz, residual, seen_by, labelled, naming, "keep", rate, units, warnings)
+            names, xyz, residual, seen_by, labelled, naming, rate, units, warnings)
         named = np.array([j for j, n in enumerate(names) if not is_unnamed(n)], np.int64)
         if measure is not None and len(measure[0]) == len(xyz):
             from openmocap.reconstruction.refind import refind
@@ -312,10 +312,11 @@ MIN_MODEL_FIT = 0.25
 
 
 def _name_from_model(names: list[str], xyz: np.ndarray, residual: np.ndarray,
-                     cameras: np.ndarray, labelled: set[str], naming: tuple, unnamed: str,
-                     rate: float, units: str, warnings: list[str]
+                     cameras: np.ndarray, labelled: set[str], naming: tuple, rate: float,
+                     units: str, warnings: list[str]
                      ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-    """The second pass of ``process``: one column per named marker (see :func:`process_take`)."""
+    """The second pass of ``process``: one column per named marker (see :func:`process_take`),
+    the unnamed ones kept (``write_markers`` drops them after looking again)."""
     from openmocap.labels.naming import name_table
     from openmocap.reconstruction.tracking import MM_PER_UNIT
 
@@ -326,7 +327,7 @@ def _name_from_model(names: list[str], xyz: np.ndarray, residual: np.ndarray,
     if guessed:
         seeds = _seeds_from_model(model, xyz * mm, warnings)
     result = name_table(xyz * mm, seeds, model, rate=rate, unnamed_names=names,
-                        keep_unnamed=unnamed == "keep", trust_seeds=not guessed)
+                        trust_seeds=not guessed)
     if model is not None:
         found = len(model) - len([n for n in result.missing if n in model.index])
         if found < max(3, MIN_MODEL_FIT * len(model)):
@@ -450,12 +451,8 @@ def process_chunk(
     core.name_online = False
     core.keep_tentative = naming
     collector = _Collector(take.path, core.names, take.rate, rig.units)
-    seen_pois: list[list[np.ndarray]] = []
-
-    def each_frame(i: int, markers: Markers3D, views: list) -> None:
-        seen_pois.append([np.array(v.pois.xy, np.float64) for v in views])
-
-    summary = core.run([collector], each_frame if naming else None)
+    seen_pois = _PoiRecord()
+    summary = core.run([collector], seen_pois if naming else None)
     names, xyz, residual = collector.table()
     fill = None
     if naming and isinstance(core.reconstructor, TrackingReconstructor):
@@ -463,8 +460,18 @@ def process_chunk(
     decode = sum(c.decode_seconds for c in cameras)
     return TakeChunk(start, start + len(xyz), names, xyz, residual, summary, len(cameras),
                      decode, take.rate, rig.units, len(rig), label_names(clicks),
-                     collector.born(), fill, seen_pois if naming else None,
+                     collector.born(), fill, seen_pois.frames if naming else None,
                      core.calibration if naming else None)
+
+
+class _PoiRecord:
+    """A core's per-frame callback keeping each frame's POIs: ``frames[i][c]`` (k, 2) px."""
+
+    def __init__(self) -> None:
+        self.frames: list[list[np.ndarray]] = []
+
+    def __call__(self, i: int, markers: Markers3D, views: list) -> None:
+        self.frames.append([np.array(v.pois.xy, np.float64) for v in views])
 
 
 class _RangeCamera(PlaybackCamera):

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 import threading
 import time
 from collections import deque
@@ -44,6 +43,7 @@ from openmocap.calibration.camera import Calibration
 from openmocap.cameras.base import Camera
 from openmocap.errors import InputError
 from openmocap.labels.model import MarkerModel, load_model
+from openmocap.labels.names import is_unnamed
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
@@ -72,8 +72,6 @@ WARM_UP_FRAMES = 60
 :meth:`Session._warm_up`)."""
 WAIT_S = 10.0
 """Longest a request waits for the worker before giving up."""
-AUTO_NAME = re.compile(r"M\d{3,}")
-"""The names the 3D tracker gives the tracks no label names (``M001``, ``M002``, ...)."""
 LEARN_EVERY = 5
 """The session's marker model learns from every this many frames (see :meth:`Session.
 marker_model`)."""
@@ -756,10 +754,9 @@ class Session:
 
     def _learn(self, markers: Markers3D) -> None:
         """Teach the marker model the distances between the named markers of a frame."""
-        known = set(self._order) | set(self.names)
         ok = np.isfinite(markers.xyz).all(axis=1)
         rows = [i for i, (n, k) in enumerate(zip(markers.names, ok, strict=True))
-                if k and n != PLACEHOLDER and (not AUTO_NAME.fullmatch(n) or n in known)]
+                if k and self.is_named(n)]
         if len(rows) < 2:
             return
         names = [markers.names[i] for i in rows]
@@ -993,7 +990,7 @@ class Session:
         (``M001``...; a label or joint name of that form still counts as a name)."""
         if name == PLACEHOLDER:
             return False
-        return not AUTO_NAME.fullmatch(name) or name in self._order or name in self.names
+        return not is_unnamed(name) or name in self._order or name in self.names
 
     def name_counts(self) -> tuple[int, int]:
         """(named, shown): of the markers the newest frame shows (those with a position), how

@@ -272,14 +272,19 @@ def candidate_scores(x: np.ndarray, named: np.ndarray, expect: Expectation
 
 
 def choose(fit: np.ndarray, total: np.ndarray, out: np.ndarray, turned: np.ndarray,
-           steady: np.ndarray, allowed: np.ndarray, expect: Expectation, frames: int,
+           steady: np.ndarray, expect: Expectation, frames: int,
            span: int | None = None) -> int:
-    """The one name that fits (index), or -1 while none or more than one does.
+    """Of the candidate names (the rows of ``expect`` and of :func:`candidate_scores`'
+    results), the one that fits (its row), or -1 while none or more than one does.
 
-    A partner agrees when the distance fitted in at least ``AGREE`` of three or more frames,
-    a confirmed one disagrees when it fitted in fewer than half; a name needs more partners
-    agreeing than disagreeing (two, or one confirmed and none against, over a longer fit),
-    and no range left in more than ``MAX_MISFIT`` of the frames.
+    ``frames`` are the samples compared, ``span`` the frames the track spans (default
+    ``frames``). A partner agrees when the distance fitted in at least ``AGREE`` of three or
+    more frames, and disagrees when it fitted in fewer than half (counted only if the pair's
+    statistics rest on as many frames as the track spans). A name needs a partner that is
+    confirmed or that the track shows rigid; then three agreeing partners (two when fewer
+    are in view), more than disagree, or a single one the track shows rigid beyond doubt
+    with none against; no range left in more than ``MAX_MISFIT`` of the frames; and no other
+    name fitting about as well.
     """
     enough = total >= 3
     frac = np.where(enough, fit / np.maximum(total, 1), 0.0)
@@ -308,8 +313,8 @@ def choose(fit: np.ndarray, total: np.ndarray, out: np.ndarray, turned: np.ndarr
     # more partners in view, a name needs three, and more agreeing than doubting.
     visible = (expect.candidate & enough).sum(axis=1)
     several = (n_agree >= np.minimum(3, visible)) & (n_agree >= 2) & (n_agree > doubt)
-    good = allowed & ~veto & sure & ((several & (fits >= MIN_FITS))
-                                     | ((against == 0) & strong & (fits >= 3 * MIN_FITS)))
+    good = ~veto & sure & ((several & (fits >= MIN_FITS))
+                           | ((against == 0) & strong & (fits >= 3 * MIN_FITS)))
     if not good.any():
         return -1
     idx = np.flatnonzero(good)

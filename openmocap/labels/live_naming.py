@@ -39,34 +39,57 @@ class OnlineNamer:
         self.expect: Expectation | None = None
         self.samples: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
         self.age: dict[tuple[int, int], int] = {}
-        self.lived: dict[str, int] = {}
         self.lasting = max(1, round(LASTING_S * rate))
+        self._is_label = np.array([not UNNAMED.fullmatch(n) for n in self.names], bool)
+        # Per output column (columns only ever grow): its name's index here (-1: not a
+        # name yet), whether the tracker made it up (M###), the frames it was seen.
+        self._col_k = np.empty(0, np.int64)
+        self._col_unnamed = np.empty(0, bool)
+        self._lived = np.empty(0, np.int64)
+
+    def _see_columns(self, columns: list[str]) -> None:
+        """Take in the columns created since the last frame."""
+        old = len(self._col_k)
+        if len(columns) == old:
+            return
+        fresh = columns[old:]
+        self._col_k = np.concatenate([self._col_k, [self.index.get(c, -1) for c in fresh]]
+                                     ).astype(np.int64)
+        self._col_unnamed = np.concatenate([self._col_unnamed,
+                                            [bool(UNNAMED.fullmatch(c)) for c in fresh]])
+        self._lived = np.concatenate([self._lived, np.zeros(len(fresh), np.int64)])
+
+    def _add_names(self, new: list[str]) -> None:
+        """Names from now on: their rows in the window, the prior and the expectation."""
+        self.names += new
+        self.index = {n: k for k, n in enumerate(self.names)}
+        pad = np.full(self.history.shape[:1] + (len(new), 3), np.nan)
+        self.history = np.concatenate([self.history, pad], axis=1)
+        if self.prior is not None:
+            self.prior = self.prior.reindexed(self.names)
+        self._is_label = np.array([not UNNAMED.fullmatch(n) for n in self.names], bool)
+        self.expect = None
+        self.samples.clear()
 
     def step(self, columns: list[str], xyz: np.ndarray, waiting: np.ndarray | None = None,
              waiting_xyz: np.ndarray | None = None) -> tuple[dict[int, str], dict[int, str]]:
         """Columns ``columns`` at ``xyz`` (n, 3) mm this frame (NaN: not seen), and the tracks
         ``waiting`` (w,) for a column at ``waiting_xyz`` (w, 3) mm: which unnamed columns
         (column -> name) and which waiting tracks (track id -> name) to name now."""
+        seen = np.isfinite(xyz).all(axis=1)
+        self._see_columns(columns)
         # A label given while running (a click) is a name from now on; so is an unnamed
         # column once it has lived ``LASTING_S``: a marker outside the labels, whose track
         # should take its column back after an occlusion as a labelled one does.
-        for c, ok in zip(columns, np.isfinite(xyz).all(axis=1), strict=True):
-            if ok and c not in self.index and UNNAMED.fullmatch(c):
-                self.lived[c] = self.lived.get(c, 0) + 1
-        new = [c for c in columns if c not in self.index and (
-            not UNNAMED.fullmatch(c) or self.lived.get(c, 0) >= self.lasting)]
-        if new:
-            self.names += new
-            self.index = {n: k for k, n in enumerate(self.names)}
-            pad = np.full(self.history.shape[:1] + (len(new), 3), np.nan)
-            self.history = np.concatenate([self.history, pad], axis=1)
-            if self.prior is not None:
-                self.prior = self.prior.reindexed(self.names)
-            self.expect = None
-            self.samples.clear()
+        outside = self._col_k < 0
+        self._lived += seen & outside & self._col_unnamed
+        new = np.flatnonzero(outside & (~self._col_unnamed | (self._lived >= self.lasting)))
+        if len(new):
+            self._add_names([columns[c] for c in new.tolist()])
+            self._col_k[new] = np.arange(len(self.names) - len(new), len(self.names))
         K = len(self.names)
-        model_k = np.array([self.index.get(c, -1) for c in columns], np.int64)
-        is_label = np.array([not UNNAMED.fullmatch(n) for n in self.names], bool)
+        model_k = self._col_k
+        is_label = self._is_label
         named_cols = np.flatnonzero(model_k >= 0)
         Y = np.full((K, 3), np.nan)
         Y[model_k[named_cols]] = xyz[named_cols]
@@ -77,12 +100,10 @@ class OnlineNamer:
             self.expect = Expectation.of_table(self.history[:min(self.kept, len(self.history))],
                                                self.prior)
         self.frame += 1
-        seen = np.isfinite(xyz).all(axis=1)
         taken = np.isfinite(Y).all(axis=1)
         out: dict[int, str] = {}
         tracks: dict[int, str] = {}
-        unnamed = np.array([bool(UNNAMED.fullmatch(c)) for c in columns], bool)
-        keys = [(0, c, xyz[c]) for c in np.flatnonzero(seen & unnamed).tolist()]
+        keys = [(0, c, xyz[c]) for c in np.flatnonzero(seen & self._col_unnamed).tolist()]
         if waiting is not None and waiting_xyz is not None:
             keys += [(1, int(t), waiting_xyz[i]) for i, t in enumerate(np.asarray(waiting))]
         alive = set()
@@ -108,8 +129,7 @@ class OnlineNamer:
                 continue
             sub = self.expect.rows(cand)
             fit, total, outside, turned, steady = candidate_scores(x, named, sub)
-            k = choose(fit, total, outside, turned, steady, np.ones(len(cand), bool), sub,
-                       len(buf))
+            k = choose(fit, total, outside, turned, steady, sub, len(buf))
             if k >= 0:
                 a = int(cand[k])
                 (tracks if kind else out)[c] = self.names[a]

@@ -70,7 +70,7 @@ class Fragment:
     stop: int
     name: int = -1
     strikes: dict[int, int] = field(default_factory=dict)
-    """Times each name was found not to fit (it may be tried again once, then never)."""
+    """Times each name was found not to fit (it is tried again twice, then never)."""
     until: dict[int, int] = field(default_factory=dict)
     """Name -> the round before which it is not tried again."""
 
@@ -132,7 +132,6 @@ def name_table(
     *,
     rate: float = 100.0,
     unnamed_names: list[str] | None = None,
-    keep_unnamed: bool = True,
     trust_seeds: bool = True,
 ) -> NamedTable:
     """Name a take's tracks (see the module docstring).
@@ -146,7 +145,6 @@ def name_table(
     unnamed_names : the input columns' names (default ``M001``... in order): unnamed columns
         keep theirs, and a fragment of a column named as a marker that no evidence names
         keeps that name if the model has nothing against it.
-    keep_unnamed : False leaves unnamed fragments out.
     trust_seeds : False when the seeds are guesses (a model's reference pose matched to the
         tracks, not labels): each must fit the model's distances to the others, or it goes.
     """
@@ -164,10 +162,9 @@ def name_table(
     names += [f"\0spare{k}" for k in range(n_spare)]
     index = {nm: k for k, nm in enumerate(names[:K])}
     prior = None if model is None else model.reindexed(names)
-    first: dict[int, Fragment] = {}
-    for fr in frags:
-        if fr.column not in first:
-            first[fr.column] = fr
+    first: dict[int, int] = {}  # column -> its first fragment
+    for i, fr in enumerate(frags):
+        first.setdefault(fr.column, i)
     P = np.full((F, K + n_spare, 3), np.nan)
     owner = np.full((F, K + n_spare), -1, np.int64)
 
@@ -184,16 +181,15 @@ def name_table(
         owner[fr.start:fr.stop, fr.name][mine] = -1
         fr.name = -1
 
-    position = {id(fr): i for i, fr in enumerate(frags)}
     trusted = set()
     for column, name in seeds.items():
-        fr = first.get(column)
-        if fr is not None and (owner[fr.start:fr.stop, index[name]] < 0).all():
-            assign(position[id(fr)], index[name])
-            trusted.add(position[id(fr)])
+        i = first.get(column)
+        if i is not None and (owner[frags[i].start:frags[i].stop, index[name]] < 0).all():
+            assign(i, index[name])
+            trusted.add(i)
     if not trust_seeds and prior is not None:
         trusted.clear()
-        judge = Expectation.of(prior, noise_mm=distance_noise(xyz))
+        judge = Expectation.of(prior, noise_mm=noise)
         for _ in range(MAX_ROUNDS):
             wrong = [i for i, fr in enumerate(frags)
                      if fr.name >= 0 and not _still_fits(xyz, fr, P, judge)]
@@ -242,7 +238,8 @@ def name_table(
                         assign(i, a)
                         changed = True
             # What the names learnt since may show wrong: a fragment that no longer fits its
-            # name, judged on what the others of that name teach, loses it (for good).
+            # name, judged on what the others of that name teach, loses it (for two rounds;
+            # the third time, for good: Fragment.ban).
             step = max(1, -(-F // STAT_FRAMES))
             Ps = P[::step]
             stats = robust_statistics(Ps, max_frames=len(Ps))
@@ -322,14 +319,13 @@ def name_table(
             dropped["blip"] += 1
         elif _static(xyz, fr, rate):
             dropped["static"] += 1
-        elif keep_unnamed:
+        else:
             column = extra.setdefault(fr.column, np.full((F, 3), np.nan))
             column[fr.start:fr.stop] = x
-    kept = K_out if keep_unnamed else K
-    out_names = names[:kept]
-    cols = [P[:, :kept]]
+    out_names = names[:K_out]
+    cols = [P[:, :K_out]]
     column_of = np.array([f.column for f in frags] + [-1])
-    source = [np.where(owner[:, :kept] >= 0, column_of[owner[:, :kept]], -1)]
+    source = [np.where(owner[:, :K_out] >= 0, column_of[owner[:, :K_out]], -1)]
     taken = set(out_names)
     for j in sorted(extra):
         name = _fresh_name((unnamed_names or [])[j:][:1], names)
@@ -381,8 +377,7 @@ def _still_fits(xyz: np.ndarray, fr: Fragment, P: np.ndarray, expect: Expectatio
     fit, total, out, turned, steady = candidate_scores(xyz[frames, fr.column], P[frames], sub)
     if not (total[0] >= 3).any():
         return True
-    return choose(fit, total, out, turned, steady, np.ones(1, bool), sub, len(frames),
-                  len(fr)) == 0
+    return choose(fit, total, out, turned, steady, sub, len(frames), len(fr)) == 0
 
 
 def _no_objection(xyz: np.ndarray, fr: Fragment, a: int, P: np.ndarray,
@@ -410,20 +405,17 @@ def _best_name(xyz: np.ndarray, fr: Fragment, P: np.ndarray, owner: np.ndarray,
     if only is not None:
         free &= only
     free[fr.banned(now)] = False
-    if not free.any():
-        return -1
-    frames = _sample(fr)
     cand = np.flatnonzero(free & expect.candidate.any(axis=1))  # free names it can tell
     if len(cand) == 0:
         return -1
+    frames = _sample(fr)
+    x = xyz[frames, fr.column]
     sub = expect.rows(cand)
-    fit, total, out, turned, steady = candidate_scores(xyz[frames, fr.column], P[frames], sub)
-    k = choose(fit, total, out, turned, steady, np.ones(len(cand), bool), sub, len(frames),
-               len(fr))
+    fit, total, out, turned, steady = candidate_scores(x, P[frames], sub)
+    k = choose(fit, total, out, turned, steady, sub, len(frames), len(fr))
     if k < 0:
         return -1
     a = int(cand[k])
-    x = xyz[frames, fr.column]
     if not placed_where_expected(x, frames, a, P, expect) or (
             len(fr) < SHORT_FRAMES and not _tight(x, P[frames], a, expect)):
         fr.ban(a, now)

@@ -119,6 +119,7 @@ class TrackingReconstructor(Reconstructor):
         """Keep each frame's points and tracks for :meth:`backfill` (offline only: it grows
         with the take)."""
         self._log: list[tuple] = []
+        self._columns_seen = 0  # of tracks.columns, looked at for a label (a namer to start)
 
     def start(
         self,
@@ -145,11 +146,9 @@ class TrackingReconstructor(Reconstructor):
         self.merge_ratio = self.parameters.merge_ratio
         self.namer = None
         self._log = []
+        self._columns_seen = 0
         if self.name_online and (names or self.marker_model is not None):
-            from openmocap.labels.live_naming import OnlineNamer
-
-            self.namer = OnlineNamer(list(names or []), self.marker_model, rate=self.rate)
-            self.tracks.hold = round(HOLD_S * self.rate)
+            self._start_namer(list(names or []))
 
     @property
     def names(self) -> list[str]:
@@ -181,18 +180,25 @@ class TrackingReconstructor(Reconstructor):
         if self.frames <= CHECK_FRAMES:
             self._check_fit(views, points)
         markers = self._markers(points, frame)
-        self._last_xyz = np.asarray(points.xyz, np.float64).reshape(-1, 3)
-        if (self.namer is None and self.name_online
-                and any(not is_unnamed(c) for c in tracks.columns)):
-            from openmocap.labels.live_naming import OnlineNamer
-
-            self.namer = OnlineNamer([], self.marker_model, rate=self.rate or 100.0)  # a click
-            tracks.hold = round(HOLD_S * (self.rate or 100.0))
+        if self.namer is None and self.name_online and len(tracks.columns) > self._columns_seen:
+            fresh = tracks.columns[self._columns_seen:]
+            self._columns_seen = len(tracks.columns)
+            if any(not is_unnamed(c) for c in fresh):  # a label given while running
+                self._start_namer([])
         if self.namer is not None:
-            self._rename(markers, frame)
+            self._rename(markers, frame, points)
         return markers
 
-    def _rename(self, markers: Markers3D, frame: TrackFrame) -> None:
+    def _start_namer(self, names: list[str]) -> None:
+        """Name tracks live from now on; new tracks wait ``HOLD_S`` for a name."""
+        from openmocap.labels.live_naming import OnlineNamer
+
+        rate = self.rate or 100.0
+        self.namer = OnlineNamer(names, self.marker_model, rate=rate)
+        assert self.tracks is not None
+        self.tracks.hold = round(HOLD_S * rate)
+
+    def _rename(self, markers: Markers3D, frame: TrackFrame, points: Points3D) -> None:
         """Give unnamed tracks the labels the namer finds they fit (from the next frame)."""
         tracks = self.tracks
         assert tracks is not None and self.namer is not None
@@ -203,7 +209,7 @@ class TrackingReconstructor(Reconstructor):
         wait = wait[tracks.confirmed[rows]]  # confirmed, waiting for a column
         found, waiting = self.namer.step(
             markers.names, markers.xyz * self.mm_per_unit, frame.track[wait],
-            self._last_xyz[wait] * self.mm_per_unit)
+            np.asarray(points.xyz, np.float64)[wait] * self.mm_per_unit)
         ids, names = [], []
         for column, name in found.items():
             point = np.flatnonzero(frame.column == column)
