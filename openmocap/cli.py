@@ -10,9 +10,9 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from openmocap.errors import InputError
+from openmocap.errors import InputError, UnusableResult
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_UNUSABLE = 0, 1, 2, 3
 SLOW_START_S = 5.0
 """Seconds without progress after which a progress bar explains the wait (compilation)."""
 
@@ -35,6 +35,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as err:
         print(f"openmocap: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except UnusableResult as err:
+        print(f"openmocap: warning: {err}", file=sys.stderr)
+        return EXIT_UNUSABLE
     except OSError as err:
         where = err.filename or "output"
         print(f"openmocap: error: {where}: {err.strerror or err}", file=sys.stderr)

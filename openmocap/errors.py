@@ -16,3 +16,12 @@ class InputError(Exception):
         self.where = str(where)
         self.problem = problem
         super().__init__(f"{self.where}: {problem}")
+
+
+class UnusableResult(Exception):
+    """The run worked but its result is not usable (SPEC section 5, exit status 3).
+
+    ``str(err)`` is one line saying why and what the likely cause is (the threshold,
+    the cameras, the calibration); nothing is written under the final name unless the
+    user asked for it (``--force``).
+    """
