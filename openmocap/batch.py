@@ -25,7 +25,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from openmocap.errors import InputError
+from openmocap.errors import InputError, UnusableResult
 from openmocap.settings import Settings
 
 OK, FAILED, SKIPPED = "ok", "failed", "skipped"
@@ -166,7 +166,7 @@ def _names(options: BatchOptions):  # -> (Skeleton | None, (names, source) | Non
 
 
 def _one_line(err: BaseException, take: Path) -> str:
-    if isinstance(err, InputError):
+    if isinstance(err, InputError | UnusableResult):
         text = str(err)
     elif isinstance(err, OSError):
         text = f"{err.filename or take}: {err.strerror or err}"
@@ -269,6 +269,7 @@ def finish_chunks(take: Path, output: Path, options: BatchOptions, *chunks) -> T
             units=first.units, n_cameras=first.n_cameras, labelled=set(first.labelled),
             skeleton=skeleton, template=template, fill_gaps=options.fill_gaps,
             naming=(None, None) if first.labelled else None, measure=measure,
+            usable=_usable(chunks, options.settings or Settings()),
         )
     except Exception as err:
         return TakeReport(take, output, FAILED, seconds=chunk_seconds, error=_one_line(err, take))
@@ -276,6 +277,17 @@ def finish_chunks(take: Path, output: Path, options: BatchOptions, *chunks) -> T
     return TakeReport(take, output, OK, result.summary.frames, len(result.summary.names),
                       result.mean_residual, seconds, chunk_cpu + time.process_time() - cpu, "",
                       list(result.warnings), len(chunks), stitched.seams)
+
+
+def _usable(chunks, settings: Settings):
+    """A stitched take's :func:`~openmocap.processing.table_check`, from its chunks' tallies."""
+    from openmocap.processing import table_check
+
+    outcome = chunks[0].outcome
+    for chunk in chunks[1:]:
+        outcome = outcome + chunk.outcome
+    return table_check(outcome, getattr(settings.detection, "threshold", None),
+                       chunks[0].calibration_path)
 
 
 # --- the batch (it runs where the command runs) ----------------------------------------------
@@ -296,17 +308,24 @@ class BatchResult:
         return 1 if self.failed else 0
 
 
-def local_cluster(workers: int | None = None, retries: int = DEFAULT_RETRIES):
+DASHBOARD = "127.0.0.1:0"
+"""Where a local cluster's dashboard listens: this machine only, a free port (another
+cluster may hold dask's usual 8787). It shows the takes' paths: not for the network."""
+
+
+def local_cluster(workers: int | None = None, retries: int = DEFAULT_RETRIES,
+                  dashboard: str = DASHBOARD):
     """A :class:`~distributed.LocalCluster` of ``workers`` processes (default: one per core),
-    one thread each (a take's own threads share it), quiet; its scheduler's web server on
-    a free port (another cluster may hold dask's usual 8787)."""
+    one thread each (a take's own threads share it), quiet; the scheduler and the workers
+    listen on 127.0.0.1, its dashboard on ``dashboard`` (``HOST:PORT``)."""
     import dask
     from distributed import LocalCluster
 
     n = workers or os.cpu_count() or 1
     with dask.config.set({"distributed.scheduler.allowed-failures": retries}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            dashboard_address=":0", silence_logs=logging.ERROR)
+                            host="127.0.0.1", dashboard_address=dashboard,
+                            silence_logs=logging.ERROR)
 
 
 def run_batch(
@@ -322,6 +341,8 @@ def run_batch(
     retries: int = DEFAULT_RETRIES,
     progress: bool = False,
     on_done: Callable[[TakeReport], None] | None = None,
+    dashboard: str = DASHBOARD,
+    on_dashboard: Callable[[str], None] | None = None,
 ) -> BatchResult:
     """Process ``takes`` on Dask: on ``client`` if given, else on the scheduler at
     ``scheduler``, else on a local cluster of ``workers`` processes (closed at the end).
@@ -329,8 +350,9 @@ def run_batch(
     Outputs go to ``out_dir`` (created), else beside each take. ``resume``
     skips the takes whose output exists. ``progress`` shows a bar over the
     takes on stderr. ``on_done(report)`` is called as each take ends (in this
-    thread). Bad options raise :class:`InputError`; a take's failure is its
-    report's.
+    thread). A local cluster's dashboard listens on ``dashboard`` (``HOST:PORT``);
+    ``on_dashboard(link)`` is told where, once it runs. Bad options raise
+    :class:`InputError`; a take's failure is its report's.
     """
     options = options or BatchOptions()
     takes = [Path(t).resolve() for t in takes]
@@ -362,8 +384,14 @@ def run_batch(
                 raise InputError(f"--scheduler {scheduler}",
                                  f"no Dask scheduler answers: {err}") from None
         else:
-            own_cluster = local_cluster(workers, retries)
+            try:
+                own_cluster = local_cluster(workers, retries, dashboard)
+            except (OSError, ValueError) as err:
+                raise InputError(f"--dashboard {dashboard}", f"cannot serve there: {err}"
+                                 ) from None
             client = Client(own_cluster)
+            if on_dashboard is not None and own_cluster.dashboard_link:
+                on_dashboard(own_cluster.dashboard_link)
     bar = None
     if progress:
         from tqdm import tqdm

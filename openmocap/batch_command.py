@@ -79,12 +79,22 @@ def add_parser(subparsers: Any) -> None:
                         "tracker's memory, tracks.coast_s + tracks.forget_s, and "
                         "tracks.rigid_frames: 31 s at the default settings; see docs/batch.md)")
     _settings_arguments(batch)
+    batch.add_argument("--dashboard", metavar="ADDRESS", default=None,
+                       help="where the local cluster's dashboard listens, HOST:PORT (default "
+                       "127.0.0.1 and a free port: this machine only)")
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
     batch.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from openmocap.batch import DEFAULT_RETRIES, BatchOptions, Chunking, run_batch, summary_table
+    from openmocap.batch import (
+        DASHBOARD,
+        DEFAULT_RETRIES,
+        BatchOptions,
+        Chunking,
+        run_batch,
+        summary_table,
+    )
     from openmocap.cli import settings_from_args
 
     settings = settings_from_args(args)
@@ -99,6 +109,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--retries", f"must not be negative, got {args.retries}")
     if args.rate is not None and args.rate <= 0:
         raise InputError("--rate", f"must be positive, got {args.rate}")
+    if args.scheduler is not None and args.dashboard is not None:
+        raise InputError("--dashboard", "is for the local cluster: a --scheduler serves its "
+                         "own")
     if args.labels is not None and args.no_labels:
         raise InputError("--no-labels", "cannot be given with --labels")
     if args.overlap is not None and args.chunks is None and args.chunk_frames is None:
@@ -117,9 +130,15 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers, resume=args.resume, chunking=chunking,
         retries=DEFAULT_RETRIES if args.retries is None else args.retries,
         progress=not args.quiet, on_done=_report_errors,
+        dashboard=args.dashboard or DASHBOARD,
+        on_dashboard=None if args.quiet else _say_dashboard,
     )
     sys.stdout.write(summary_table(result))
     return result.exit_status
+
+
+def _say_dashboard(link: str) -> None:
+    print(f"openmocap: the batch's dashboard: {link}", file=sys.stderr)
 
 
 def _report_errors(report) -> None:

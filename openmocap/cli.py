@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     process.add_argument("--unnamed", choices=["keep", "drop"], default="keep",
                          help="markers no label or model names: keep as M001... (default) "
                          "or leave out")
+    process.add_argument("--force", action="store_true",
+                         help="write the output even when (almost) nothing was reconstructed "
+                         "(the exit status is still 3)")
     _settings_arguments(process)
     process.add_argument("--quiet", action="store_true", help="no progress output")
     process.set_defaults(func=_process)
@@ -203,6 +206,14 @@ def _render(args: argparse.Namespace) -> int:
     )
     if progress is not None:
         progress.close()
+    if args.frames is not None:
+        from openmocap.take import open_take
+
+        made = open_take(path).n_frames
+        if made < args.frames:
+            print(f"openmocap: warning: --frames {args.frames}: the motion lasts {made} frames "
+                  f"at {args.rate:g} Hz and speed {args.speed:g}; rendered {made}",
+                  file=sys.stderr)
     if not args.quiet:
         print(f"wrote {path}", file=sys.stderr)
     return EXIT_OK
@@ -235,6 +246,7 @@ def _process(args: argparse.Namespace) -> int:
             use_labels=not args.no_labels,
             model=args.model,
             unnamed=args.unnamed,
+            force=args.force,
         )
     finally:
         if progress is not None:
@@ -249,6 +261,9 @@ def _process(args: argparse.Namespace) -> int:
             f"({result.decode_seconds:.1f} s of it decoding)",
             file=sys.stderr,
         )
+    if result.unusable is not None:
+        print(f"openmocap: warning: {result.unusable}", file=sys.stderr)
+        return EXIT_UNUSABLE
     return EXIT_OK
 
 

@@ -17,10 +17,11 @@ from openmocap.calibration.camera import Calibration
 from openmocap.calibration.io import load_calibration
 from openmocap.cameras.playback import PlaybackCamera
 from openmocap.core import Core, RunSummary
-from openmocap.errors import InputError
+from openmocap.errors import InputError, UnusableResult
 from openmocap.labels.labels_file import Labels, label_names, read_labels
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
+from openmocap.reconstruction.outcome import Outcome
 from openmocap.reconstruction.tracking import TrackingReconstructor
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
@@ -40,6 +41,9 @@ class ProcessResult:
     """The sidecar listing the filled gaps (``--fill-gaps``), if any."""
     mean_residual: float = float("nan")
     """Mean reprojection error of the written (measured) samples, px; NaN when none."""
+    unusable: str | None = None
+    """Why the result is not usable (SPEC section 5, exit status 3), when ``force`` wrote it
+    anyway; otherwise such a run raises :class:`~openmocap.errors.UnusableResult`."""
 
     @property
     def camera_frames_per_second(self) -> float:
@@ -118,6 +122,7 @@ def process_take(
     use_labels: bool = True,
     model: str | Path | None = None,
     unnamed: str = "keep",
+    force: bool = False,
 ) -> ProcessResult:
     """Detect, track and reconstruct a take; write its markers.
 
@@ -138,12 +143,17 @@ def process_take(
     (:func:`~openmocap.labels.naming.name_table`): one column per named marker over the
     whole take; ``unnamed="drop"`` leaves the markers it cannot name out.
     Bad input raises :class:`InputError` and leaves no
-    output file.
+    output file. A run that reconstructs (almost) nothing raises
+    :class:`~openmocap.errors.UnusableResult` and writes nothing, unless ``force``
+    (then the result's ``unusable`` says why); an existing output is left untouched.
     """
     settings = settings or Settings()
     take = open_take(take_path, rate)
+    warnings = list(take.warnings)
     if n_frames is not None and n_frames < 1:
         raise InputError("--frames", f"must be at least 1, got {n_frames}")
+    if n_frames is not None and n_frames > take.n_frames:
+        warnings.append(f"--frames {n_frames} is past the take's end: it has {take.n_frames}")
     rig, clicks, calibration_path, labels_path = _inputs(
         take, calibration, labels, settings, use_labels, allowed_names)
     tracks_mode = settings.reconstruction.mode == "tracks"
@@ -171,42 +181,53 @@ def process_take(
     if not output.parent.is_dir():
         raise InputError(output, "output folder does not exist")
     cameras = [PlaybackCamera(take, name, n_frames) for name in take.cameras]
+    _check_sizes(cameras, rig, calibration_path)
+    warnings += _labels_outside(clicks, cameras, labels_path)
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
     core.name_online = False
     offline = labeller_template is not None or fill_gaps is not None or naming
     total = len(cameras[0])
     seen_pois = _PoiRecord()  # for looking again (reconstruction/refind.py)
+    outcome = Outcome(take.cameras)
 
     def each_frame(i: int, markers: Markers3D, views: list) -> None:
+        outcome(i, markers, views)
         if naming:
             seen_pois(i, markers, views)
         if on_frame is not None:
             on_frame(i + 1, total)
 
-    callback = each_frame if naming or on_frame is not None else None
-
+    threshold = getattr(settings.detection, "threshold", None)
+    usable = table_check(outcome, threshold, calibration_path)
     if not offline:
-        writer = make_writer(fmt, output, core.names, take.rate, rig.units, skeleton)
+        writer = _Deferred(make_writer(fmt, output, core.names, take.rate, rig.units, skeleton))
         residuals = _ResidualMean(output, core.names, take.rate, rig.units)
-        summary = core.run([writer, residuals], callback)
+        summary = core.run([writer, residuals], each_frame)
+        problem = outcome.problem(threshold, str(calibration_path))
+        writer.finish(problem is None or force)
+        if problem is not None and not force:
+            raise UnusableResult(f"{problem}; nothing written (--force writes it)")
         decode = sum(c.decode_seconds for c in cameras)
-        return ProcessResult(output, summary, len(cameras), decode,
-                             mean_residual=residuals.mean)
+        return ProcessResult(output, summary, len(cameras), decode, warnings,
+                             mean_residual=residuals.mean, unusable=problem)
     collector = _Collector(output, core.names, take.rate, rig.units)
     core.marker_model = marker_model
     core.keep_tentative = naming
-    summary = core.run([collector], callback)
+    summary = core.run([collector], each_frame)
     names, xyz, residual = collector.table()
     seen_by = collector.cameras(len(rig))
     if naming and isinstance(core.reconstructor, TrackingReconstructor):
         core.reconstructor.backfill(xyz, residual, seen_by)
     decode = sum(c.decode_seconds for c in cameras)
-    return write_markers(
+    result = write_markers(
         names, xyz, residual, output, summary, len(cameras), decode, fmt=fmt, rate=take.rate,
         units=rig.units, n_cameras=len(rig), labelled=set(label_names(clicks)),
         skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps,
         naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by,
-        measure=(seen_pois.frames, core.calibration, settings) if naming else None)
+        measure=(seen_pois.frames, core.calibration, settings) if naming else None,
+        usable=usable, force=force)
+    result.warnings[:0] = warnings
+    return result
 
 
 def write_markers(
@@ -230,6 +251,8 @@ def write_markers(
     unnamed: str = "keep",
     seen_by: np.ndarray | None = None,
     measure: tuple | None = None,
+    usable: Callable[[np.ndarray], str | None] | None = None,
+    force: bool = False,
 ) -> ProcessResult:
     """The offline end of :func:`process_take`: name from ``template``, fill gaps, write.
 
@@ -240,7 +263,9 @@ def write_markers(
     (``unnamed``: keep or drop what neither names). ``seen_by`` (F, n, C) bool: the
     cameras that saw each sample (None: not known). ``measure`` is ``(POIs of each
     frame, calibration, settings)``: the named markers are looked for again in their gaps
-    (:func:`~openmocap.reconstruction.refind.refind`).
+    (:func:`~openmocap.reconstruction.refind.refind`). ``usable(xyz)`` says why the table to
+    be written is not usable (None: it is); then nothing is written and
+    :class:`~openmocap.errors.UnusableResult` is raised, unless ``force``.
     """
     labeller_template = template
     warnings: list[str] = []
@@ -275,6 +300,9 @@ def write_markers(
 
         filled = fill(xyz, fill_gaps)
         xyz, mask, gaps = filled.xyz, filled.mask, filled.gaps
+    problem = usable(xyz) if usable is not None else None
+    if problem is not None and not force:
+        raise UnusableResult(f"{problem}; nothing written (--force writes it)")
     writer = make_writer(fmt, output, names, rate, units, skeleton)
     # Writers that can flag filled samples themselves (C3D: residual, CSV: a column) are
     # told which; the sidecar lists them for every format (TRC has no place for them).
@@ -302,7 +330,8 @@ def write_markers(
     summary.names = list(names)
     measured = np.isfinite(residual) & ~mask
     mean = float(residual[measured].mean()) if measured.any() else float("nan")
-    return ProcessResult(output, summary, cameras, decode_seconds, warnings, sidecar, mean)
+    return ProcessResult(output, summary, cameras, decode_seconds, warnings, sidecar, mean,
+                         problem)
 
 
 REFIND_GATE_MM = 15.0
@@ -407,6 +436,9 @@ class TakeChunk:
     """Each frame's POIs per camera, for looking again at the named markers' gaps."""
     calibration: Calibration | None = None
     """The rig in the order of ``pois``' cameras."""
+    outcome: Outcome | None = None
+    """What the chunk's cameras found, for saying why a take reconstructed nothing."""
+    calibration_path: Path | None = None
 
 
 def take_frames(take_path: str | Path, rate: float | None = None) -> int:
@@ -452,7 +484,14 @@ def process_chunk(
     core.keep_tentative = naming
     collector = _Collector(take.path, core.names, take.rate, rig.units)
     seen_pois = _PoiRecord()
-    summary = core.run([collector], seen_pois if naming else None)
+    outcome = Outcome(take.cameras)
+
+    def each_frame(i: int, markers: Markers3D, views: list) -> None:
+        outcome(i, markers, views)
+        if naming:
+            seen_pois(i, markers, views)
+
+    summary = core.run([collector], each_frame)
     names, xyz, residual = collector.table()
     fill = None
     if naming and isinstance(core.reconstructor, TrackingReconstructor):
@@ -461,7 +500,7 @@ def process_chunk(
     return TakeChunk(start, start + len(xyz), names, xyz, residual, summary, len(cameras),
                      decode, take.rate, rig.units, len(rig), label_names(clicks),
                      collector.born(), fill, seen_pois.frames if naming else None,
-                     core.calibration if naming else None)
+                     core.calibration if naming else None, outcome, calibration_path)
 
 
 class _PoiRecord:
@@ -492,6 +531,68 @@ class _RangeCamera(PlaybackCamera):
                 if not self._video.grab():
                     raise InputError(self.source, "cannot decode the video up to frame "
                                      f"{self.start}")
+
+
+def table_check(outcome: Outcome, threshold: int | None, calibration: Path
+                ) -> Callable[[np.ndarray], str | None]:
+    """``usable(xyz)`` for :func:`write_markers`: why a (F, n, 3) table is not usable."""
+
+    def usable(xyz: np.ndarray) -> str | None:
+        done = int(np.isfinite(xyz).all(axis=-1).any(axis=-1).sum()) if xyz.size else 0
+        return outcome.problem(threshold, str(calibration), done)
+
+    return usable
+
+
+def _check_sizes(cameras: list[PlaybackCamera], rig: Calibration, source: Path) -> None:
+    """Every camera's frames have the size its calibration gives (SPEC section 1)."""
+    for camera in cameras:
+        if camera.name not in rig.names:
+            continue  # the core says so
+        expected = rig.camera(camera.name).size
+        if tuple(camera.size) != tuple(expected):
+            raise InputError(camera.source, (
+                f"frames are {camera.size[0]}x{camera.size[1]} px, but {source} says "
+                f"{camera.name} is {expected[0]}x{expected[1]} (another camera's calibration?)"))
+
+
+def _labels_outside(clicks: Labels, cameras: list[PlaybackCamera], source: Path) -> list[str]:
+    """A warning naming the labels that lie outside their camera's image (they name no POI)."""
+    sizes = {c.name: c.size for c in cameras}
+    outside = []
+    for camera, table in clicks.items():
+        width, height = sizes.get(camera, (np.inf, np.inf))
+        outside += [f"{name} ({camera}: {x:g}, {y:g})" for name, (x, y) in table.items()
+                    if not (0 <= x < width and 0 <= y < height)]
+    if not outside:
+        return []
+    return [f"{source}: labels outside the image name no marker: {', '.join(outside)}"]
+
+
+class _Deferred(MarkerWriter):
+    """A writer whose :meth:`close` waits for :meth:`finish`: whether the file is kept is
+    decided after the run (an unusable result leaves no file, SPEC section 5)."""
+
+    def __init__(self, inner: MarkerWriter) -> None:
+        super().__init__(inner.path, inner.names, inner.rate, inner.units)
+        self.inner = inner
+        self.suffix = inner.suffix
+
+    def write(self, markers: Markers3D) -> None:
+        self.inner.write(markers)
+
+    def close(self) -> None:
+        pass
+
+    def abort(self, keep_partial: bool = False) -> None:
+        self.inner.abort(keep_partial)
+
+    def finish(self, keep: bool) -> None:
+        """Move the file to its final name (``keep``), or drop it."""
+        if keep:
+            self.inner.close()
+        else:
+            self.inner.abort()
 
 
 class _Collector(MarkerWriter):

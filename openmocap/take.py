@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -14,6 +14,7 @@ from openmocap.toml_file import read_toml
 DEFAULT_RATE = 100.0
 VIDEO_SUFFIXES = (".avi", ".mkv", ".mp4", ".mov")
 FRAME_GLOB = "frame_*.png"
+FRAME_NAME = re.compile(r"frame_(\d+)\.png")
 
 
 @dataclass
@@ -21,7 +22,8 @@ class Take:
     """A take on disk.
 
     ``sources[name]`` is the camera's PNG folder or video file; ``n_frames`` is
-    the shortest camera's length (the take ends there).
+    the shortest camera's length (the take ends there). ``warnings`` are what a
+    reader should tell the user (frames missing, cameras of uneven length).
     """
 
     path: Path
@@ -29,6 +31,8 @@ class Take:
     cameras: list[str]
     sources: dict[str, Path]
     n_frames: int
+    warnings: list[str] = field(default_factory=list)
+    _frames: dict[str, list[Path | None]] = field(default_factory=dict, repr=False)
 
     @property
     def calibration_path(self) -> Path:
@@ -38,9 +42,12 @@ class Take:
     def labels_path(self) -> Path:
         return self.path / "labels.toml"
 
-    def frame_files(self, camera: str) -> list[Path]:
-        """The PNG files of a camera stored as a folder, in frame order."""
-        return sorted(self.sources[camera].glob(FRAME_GLOB))
+    def frame_files(self, camera: str) -> list[Path | None]:
+        """The PNG files of a camera stored as a folder: item i is frame i's, by the number in
+        its name (SPEC section 1), None where that camera did not deliver frame i."""
+        if camera not in self._frames:
+            self._frames[camera] = _numbered(self.sources[camera])
+        return self._frames[camera]
 
 
 def open_take(path: str | Path, rate: float | None = None) -> Take:
@@ -77,11 +84,49 @@ def open_take(path: str | Path, rate: float | None = None) -> Take:
             raise InputError(path, f"camera {name!r} listed in take.toml has no folder or video")
         sources[name] = found[name]
     take = Take(path, float(take_rate), list(names), sources, 0)
-    take.n_frames = min(_count_frames(take, name) for name in names)
+    lengths = {name: _count_frames(take, name) for name in names}
+    take.n_frames = min(lengths.values())
     if take.n_frames == 0:
-        empty = [n for n in names if _count_frames(take, n) == 0]
+        empty = [n for n in names if lengths[n] == 0]
         raise InputError(path, f"take has no frames (camera {empty[0]!r} is empty)")
+    take.warnings = _warnings(take, lengths)
     return take
+
+
+def _numbered(folder: Path) -> list[Path | None]:
+    files = {}
+    for file in folder.glob(FRAME_GLOB):
+        match = FRAME_NAME.fullmatch(file.name)
+        if match is None:
+            raise InputError(file, "a frame file is named frame_NNNNNN.png (its frame number)")
+        number = int(match.group(1))
+        if number in files:
+            raise InputError(file, f"frame {number} again (also {files[number].name})")
+        files[number] = file
+    frames: list[Path | None] = [None] * (max(files) + 1 if files else 0)
+    for number, file in files.items():
+        frames[number] = file
+    return frames
+
+
+def _warnings(take: Take, lengths: dict[str, int]) -> list[str]:
+    """One line for the frames missing inside the take, one for uneven camera lengths."""
+    warnings = []
+    missing = []
+    for name in take.cameras:
+        if take.sources[name].is_dir():
+            gaps = [i for i, f in enumerate(take.frame_files(name)[: take.n_frames]) if f is None]
+            if gaps:
+                shown = ", ".join(str(i) for i in gaps[:5]) + (", ..." if len(gaps) > 5 else "")
+                missing.append(f"{name} {len(gaps)} (frame {shown})")
+    if missing:
+        warnings.append("frame files missing, taken as frames the camera did not deliver "
+                        f"(it saw nothing): {'; '.join(missing)}")
+    if len(set(lengths.values())) > 1:
+        each = ", ".join(f"{n} {k}" for n, k in lengths.items())
+        warnings.append(f"cameras have different lengths ({each} frames): the take ends at "
+                        f"{take.n_frames}")
+    return warnings
 
 
 def _discover(path: Path) -> dict[str, Path]:

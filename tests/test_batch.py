@@ -49,7 +49,7 @@ def local_client():
     from distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
-                      dashboard_address=":0") as cluster, Client(cluster) as client:
+                      dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
         yield client
 
 
@@ -238,3 +238,24 @@ def test_chunked_take_equals_the_whole_take(tmp_path: Path, local_client) -> Non
                                                                        (496, 666, 0)]
     assert (tmp_path / "out" / "long.trc").read_bytes() == (
         tmp_path / "whole" / "long.trc").read_bytes()
+
+
+def test_the_local_cluster_listens_on_this_machine_only() -> None:
+    """Its dashboard shows the takes' paths: it, the scheduler and the workers serve on
+    127.0.0.1 (the dashboard was on every interface)."""
+    import psutil
+
+    from openmocap.batch import local_cluster
+
+    with local_cluster(1) as cluster:
+        assert cluster.dashboard_link.startswith("http://127.0.0.1:")
+        me = psutil.Process()
+        listening = [c.laddr.ip for p in [me, *me.children(recursive=True)]
+                     for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+    assert listening and set(listening) == {"127.0.0.1"}
+
+
+def test_batch_says_where_its_dashboard_is(takes: Path, tmp_path: Path, capsys) -> None:
+    status = main(["batch", str(takes / "a"), "-o", str(tmp_path / "out"), "--workers", "1"])
+    assert status == 0
+    assert "openmocap: the batch's dashboard: http://127.0.0.1:" in capsys.readouterr().err

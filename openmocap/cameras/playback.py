@@ -36,7 +36,8 @@ class PlaybackCamera(Camera):
 
     def _probe_size(self) -> tuple[int, int]:
         if self._files is not None:
-            image = self._read_png(0)
+            first = next(i for i, f in enumerate(self._files) if f is not None)
+            image = self._read_png(first)
         else:
             self.open()
             image = self._read_video()
@@ -75,17 +76,27 @@ class PlaybackCamera(Camera):
 
     def _read_png(self, index: int) -> np.ndarray:
         path = self._files[index]  # type: ignore[index]
+        if path is None:  # a frame the camera did not deliver: it saw nothing
+            return np.zeros(self.size[::-1], np.uint8)
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise InputError(path, "cannot decode this PNG (corrupt or not an image)")
-        return _to_gray8(image, path)
+        return self._checked(_to_gray8(image, path), path)
+
+    def _checked(self, image: np.ndarray, where: object) -> np.ndarray:
+        """``image``, if it has the camera's size (SPEC section 1: every frame has it)."""
+        size = getattr(self, "size", None)
+        if size is not None and (image.shape[1], image.shape[0]) != size:
+            raise InputError(str(where), f"frame is {image.shape[1]}x{image.shape[0]} px, the "
+                             f"camera's frames are {size[0]}x{size[1]}")
+        return image
 
     def _read_video(self) -> np.ndarray:
         assert self._video is not None
         ok, image = self._video.read()
         if not ok or image is None:
             raise InputError(self.source, f"cannot decode video frame {self._index}")
-        return _to_gray8(image, self.source)
+        return self._checked(_to_gray8(image, self.source), self.source)
 
 
 def _to_gray8(image: np.ndarray, where: object) -> np.ndarray:
