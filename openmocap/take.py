@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,14 +64,18 @@ def open_take(path: str | Path, rate: float | None = None) -> Take:
         data = read_toml(manifest, "take.toml")
         take_rate = data.get("rate", DEFAULT_RATE)
         names = data.get("cameras")
-        if not isinstance(take_rate, int | float) or isinstance(take_rate, bool) or take_rate <= 0:
+        if (not isinstance(take_rate, int | float) or isinstance(take_rate, bool)
+                or not math.isfinite(take_rate) or take_rate <= 0):
             raise InputError(manifest, f"rate must be a positive number, got {take_rate!r}")
         if names is not None and (
             not isinstance(names, list) or not all(isinstance(n, str) for n in names)
         ):
             raise InputError(manifest, "cameras must be a list of names")
+        if names is not None and len(set(names)) < len(names):
+            twice = next(n for n in names if names.count(n) > 1)
+            raise InputError(manifest, f"camera {twice!r} is listed twice")
     if rate is not None:
-        if rate <= 0:
+        if not math.isfinite(rate) or rate <= 0:
             raise InputError("--rate", f"must be positive, got {rate}")
         take_rate = rate
     found = _discover(path)
