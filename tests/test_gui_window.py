@@ -335,6 +335,28 @@ def test_open_take_reprocesses_it(open_window, qtbot, small_take: Path) -> None:
     assert "take folder not found" in window.message_bar.text()
 
 
+def test_open_take_says_what_went_wrong(open_window, qtbot, small_take: Path) -> None:
+    """A missing frame file is a warning; a run that reconstructs nothing is one, and no file."""
+    session = synthetic_session(2, settings=labelled_mode())
+    window = open_window(session)
+    (small_take / "cam1" / "frame_000010.png").unlink()
+    output = small_take.with_name("gapped.trc")
+    job = window.open_take(small_take, output)
+    qtbot.waitUntil(lambda: job.done, timeout=WAIT_MS)
+    window.refresh_status()
+    assert output.is_file()
+    assert any("frame files missing" in m.text and m.level == "warning"
+               for m in window.message_bar.history)
+    session.settings.detection.threshold = 255
+    output = small_take.with_name("nothing.trc")
+    job = window.open_take(small_take, output)
+    qtbot.waitUntil(lambda: job.done, timeout=WAIT_MS)
+    window.refresh_status()
+    assert not output.exists()
+    assert "no 3D point reconstructed" in window.message_bar.text()
+    assert window.message_bar.level == "warning"
+
+
 def test_load_a_skeleton_or_names_file(open_window, qtbot, tmp_path: Path, shared: Path) -> None:
     session = synthetic_session(2, settings=labelled_mode())
     window = open_window(session)

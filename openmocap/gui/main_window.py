@@ -13,7 +13,7 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from openmocap.errors import InputError
+from openmocap.errors import InputError, UnusableResult
 from openmocap.gui.camera_window import CameraWindow
 from openmocap.gui.label_dialog import LabelDialog
 from openmocap.gui.parameters import ParametersPanel
@@ -707,7 +707,9 @@ class MainWindow(QtWidgets.QMainWindow):
             if progress is not None:
                 progress.reset()
                 progress.deleteLater()
-            if job.error is not None:
+            if isinstance(job.error, UnusableResult):
+                self.show_message("warning", f"Open take {what}: {job.error}")
+            elif job.error is not None:
                 text = str(job.error) if isinstance(job.error, InputError | OSError) else (
                     f"{type(job.error).__name__}: {job.error}")
                 self.show_message("error", f"Open take {what}: {text}")
@@ -716,6 +718,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.show_message(
                     "info", f"Wrote {result.output}: {result.summary.frames} frames, "
                     f"{len(result.summary.names)} markers")
+                for warning in result.warnings:
+                    self.show_message("warning", f"Open take {what}: {warning}")
 
     # ----------------------------------------------------------------------------------------
 
