@@ -5,7 +5,23 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from pathlib import Path
 
+import numpy as np
+
 from openmocap.types import Markers3D
+
+
+def camera_use(cameras: np.ndarray | None, n_markers: int) -> np.ndarray:
+    """``cameras`` as ``(n_markers, c)`` bool: which cameras each marker was triangulated from.
+
+    A frame without markers, or without a camera array (None, or ``(m, 0)``: the cameras
+    are not known), gives ``c = 0`` columns rather than failing to reshape.
+    """
+    if cameras is None:
+        return np.zeros((n_markers, 0), bool)
+    used = np.asarray(cameras, dtype=bool)
+    if used.size == 0:
+        return np.zeros((n_markers, used.shape[-1] if used.ndim == 2 else 0), bool)
+    return used.reshape(n_markers, -1)
 
 
 class MarkerWriter(ABC):

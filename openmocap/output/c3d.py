@@ -92,6 +92,8 @@ def write_samples(path: str | Path, samples: Samples) -> None:
                                f"got {len(names)}")
     if table.n_frames == 0:
         raise InputError(path, "no frames to write: a C3D file needs at least one")
+    if not names:
+        raise InputError(path, "no markers to write: a C3D file needs at least one")
     step = point_scale(samples)
     missing, filled = samples.missing, samples.filled
     measured = ~missing & ~filled & np.isfinite(samples.residual)

@@ -31,7 +31,7 @@ import numpy as np
 
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
-from openmocap.output.base import PartialFileWriter
+from openmocap.output.base import PartialFileWriter, camera_use
 from openmocap.output.spool import Samples, open_unbuffered, samples_of, write_all
 from openmocap.types import Markers3D, MarkerTable
 
@@ -120,7 +120,7 @@ class CSVWriter(PartialFileWriter):
         m = len(self.names)
         filled = np.zeros(m, bool) if filled is None else filled
         text = self._rows.format(self.n_frames, markers.xyz, markers.residual,
-                                 np.asarray(markers.cameras).reshape(m, -1).sum(axis=1), filled)
+                                 camera_use(markers.cameras, m).sum(axis=1), filled)
         try:
             write_all(self._file, text.encode())
             if self.fsync:

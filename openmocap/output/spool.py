@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from openmocap.errors import InputError
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerWriter, camera_use
 from openmocap.types import Markers3D, MarkerTable
 
 MAGIC = b"OPENMOCAP-SPOOL 2 "
@@ -249,11 +249,12 @@ def _assemble(names: list[str], rate: float, units: str,
     start = 0
     for width, records in runs:
         rows = slice(start, start + len(records))
-        xyz[rows, :width] = records["xyz"].reshape(-1, width, 3)
-        residual[rows, :width] = records["residual"].reshape(-1, width)
-        n_cameras[rows, :width] = records["n_cameras"].reshape(-1, width)
-        mask[rows, :width] = records["mask"].reshape(-1, width)
-        filled[rows, :width] = records["filled"].reshape(-1, width)
+        count = len(records)  # explicit: a run without markers has empty records
+        xyz[rows, :width] = records["xyz"].reshape(count, width, 3)
+        residual[rows, :width] = records["residual"].reshape(count, width)
+        n_cameras[rows, :width] = records["n_cameras"].reshape(count, width)
+        mask[rows, :width] = records["mask"].reshape(count, width)
+        filled[rows, :width] = records["filled"].reshape(count, width)
         start += len(records)
     return Samples(MarkerTable(list(names), xyz, rate, units), residual, n_cameras, mask, filled)
 
@@ -303,7 +304,7 @@ class SpooledWriter(MarkerWriter):
         missing = ~np.isfinite(xyz).all(axis=1)
         filled = np.zeros(m, bool) if filled is None else np.asarray(filled, bool).reshape(m)
         filled = filled & ~missing
-        cameras = np.asarray(markers.cameras, dtype=bool).reshape(m, -1)
+        cameras = camera_use(markers.cameras, m)
         gone = missing | filled
         try:
             self._spool.append(
