@@ -94,7 +94,7 @@ def test_c3d_of_a_take_without_any_marker_is_refused(tmp_path: Path) -> None:
     writer.write(frames()[0])
     with pytest.raises(InputError, match="no markers"):
         writer.close()
-    assert not (tmp_path / "none.c3d").exists()
+    assert list(tmp_path.iterdir()) == []  # nor the partial file
 
 
 def test_bvh_takes_frames_without_markers_or_cameras(tmp_path: Path) -> None:

@@ -77,10 +77,10 @@ def test_proc_is_unwritable_even_for_root(small_take: Path) -> None:
     assert not Path("/proc/walk.c3d").exists()
 
 
-@pytest.mark.parametrize("fmt", ["c3d", "bvh"])
+@pytest.mark.parametrize("fmt", FORMATS)
 def test_publishing_over_a_folder_fails_without_a_trace(fmt: str, tmp_path: Path) -> None:
-    """A final name that cannot be replaced (a folder): close fails, the partial file keeps the
-    frames, and no temporary file is left."""
+    """A final name that cannot be replaced (a folder): close fails naming it (not the
+    temporary or partial file), and neither the partial nor a temporary file is left."""
     from openmocap.types import Markers3D
 
     output = tmp_path / f"taken.{fmt}"
@@ -91,7 +91,8 @@ def test_publishing_over_a_folder_fails_without_a_trace(fmt: str, tmp_path: Path
     for _ in range(5):
         writer.write(Markers3D(NAMES, rng.uniform(0, 1000, (4, 3)), np.zeros(4),
                                np.ones((4, 3), bool)))
-    with pytest.raises((InputError, OSError)):
+    with pytest.raises(InputError) as caught:
         writer.close()
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"taken.{fmt}", f"taken.{fmt}.partial"]
+    assert str(caught.value) == f"{output}: cannot write: it is a folder"
+    assert [p.name for p in tmp_path.iterdir()] == [f"taken.{fmt}"]
     assert [p.name for p in output.iterdir()] == ["keep"]

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from openmocap.errors import InputError
+from openmocap.output.atomic import write_problem
 from openmocap.types import Markers3D
 
 
@@ -22,6 +25,23 @@ def camera_use(cameras: np.ndarray | None, n_markers: int) -> np.ndarray:
     if used.size == 0:
         return np.zeros((n_markers, used.shape[-1] if used.ndim == 2 else 0), bool)
     return used.reshape(n_markers, -1)
+
+
+def publish_partial(path: Path, partial: Path, publish: Callable[[], None]) -> None:
+    """Run ``publish`` (which makes ``path`` from ``partial``), then remove ``partial``.
+
+    On an error neither is left: an ``OSError`` is raised as :class:`InputError` naming
+    ``path`` (never the partial or temporary file). An interrupt (``KeyboardInterrupt``)
+    keeps ``partial``, for ``openmocap repair``.
+    """
+    try:
+        publish()
+    except Exception as err:
+        partial.unlink(missing_ok=True)
+        if isinstance(err, OSError):
+            raise InputError(path, write_problem(err)) from None
+        raise
+    partial.unlink(missing_ok=True)
 
 
 class MarkerWriter(ABC):

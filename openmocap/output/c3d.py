@@ -116,12 +116,9 @@ def write_samples(path: str | Path, samples: Samples) -> None:
     group.add_str("CAMERA_MASK", "What the camera mask bits hold: cameras, or a count",
                   meaning, len(meaning))
     writer.add_frames([(frame, no_analog) for frame in points])
-    try:
-        with atomic_output(path) as out, warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="No analog data found")
-            writer.write(out)
-    except OSError as err:
-        raise InputError(path, f"cannot write: {err.strerror or err}") from None
+    with atomic_output(path) as out, warnings.catch_warnings():  # errors name ``path``
+        warnings.filterwarnings("ignore", message="No analog data found")
+        writer.write(out)
 
 
 def write_c3d(

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from openmocap.errors import InputError
-from openmocap.output.atomic import write_atomic
-from openmocap.output.base import PartialFileWriter, camera_use
+from openmocap.output.atomic import write_atomic, write_problem
+from openmocap.output.base import PartialFileWriter, camera_use, publish_partial
 from openmocap.output.spool import Samples, open_unbuffered, samples_of, write_all
 from openmocap.types import Markers3D, MarkerTable
 
@@ -104,13 +104,13 @@ class CSVWriter(PartialFileWriter):
         try:
             self._file = open_unbuffered(self.partial_path)
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror}") from None
+            raise InputError(self.path, write_problem(err)) from None
         try:
             write_all(self._file, HEADER.encode())
         except OSError as err:
             self._file.close()
             self.partial_path.unlink(missing_ok=True)
-            raise InputError(self.path, f"cannot write: {err.strerror}") from None
+            raise InputError(self.path, write_problem(err)) from None
 
     def write(self, markers: Markers3D, filled: np.ndarray | None = None) -> None:
         if self._file is None:
@@ -126,7 +126,7 @@ class CSVWriter(PartialFileWriter):
             if self.fsync:
                 os.fsync(self._file.fileno())
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+            raise InputError(self.path, write_problem(err)) from None
         self.n_frames += 1
 
     def grow(self, names: list[str]) -> None:
@@ -139,15 +139,19 @@ class CSVWriter(PartialFileWriter):
         self._rows = _Rows(names, self.rate, self.units)
 
     def close(self) -> None:
+        """Publish ``path`` (see :func:`~openmocap.output.base.publish_partial` for errors)."""
         if self._file is None:
             return
-        os.fsync(self._file.fileno())
-        self._file.close()
-        self._file = None
-        try:
+        file, self._file = self._file, None
+
+        def publish() -> None:
+            try:
+                os.fsync(file.fileno())
+            finally:
+                file.close()
             os.replace(self.partial_path, self.path)
-        except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+
+        publish_partial(self.path, self.partial_path, publish)
 
 
 def format_samples(samples: Samples) -> str:

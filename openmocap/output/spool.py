@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from openmocap.errors import InputError
-from openmocap.output.base import MarkerWriter, camera_use
+from openmocap.output.atomic import write_problem
+from openmocap.output.base import MarkerWriter, camera_use, publish_partial
 from openmocap.types import Markers3D, MarkerTable
 
 MAGIC = b"OPENMOCAP-SPOOL 2 "
@@ -283,7 +284,7 @@ class SpooledWriter(MarkerWriter):
             self._spool: FrameSpool | None = FrameSpool(
                 self.partial_path, self.names, self.rate, units, fsync=fsync)
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror}") from None
+            raise InputError(self.path, write_problem(err)) from None
 
     @property
     def n_frames(self) -> int:
@@ -315,7 +316,7 @@ class SpooledWriter(MarkerWriter):
                 filled,
             )
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+            raise InputError(self.path, write_problem(err)) from None
 
     def grow(self, names: list[str]) -> None:
         """Add the markers ``names[len(self.names):]`` for the frames written from now on."""
@@ -329,7 +330,7 @@ class SpooledWriter(MarkerWriter):
         try:
             self._spool.grow(names)
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+            raise InputError(self.path, write_problem(err)) from None
         self.names = names
 
     @abstractmethod
@@ -341,11 +342,8 @@ class SpooledWriter(MarkerWriter):
             return
         self._spool.close()
         self._spool = None
-        try:
-            self.publish(read_spool(self.partial_path))
-        except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
-        self.partial_path.unlink(missing_ok=True)
+        publish_partial(self.path, self.partial_path,
+                        lambda: self.publish(read_spool(self.partial_path)))
 
     def abort(self, keep_partial: bool = False) -> None:
         if self._spool is None:

@@ -16,8 +16,8 @@ import numpy as np
 from numba import njit
 
 from openmocap.errors import InputError
-from openmocap.output.atomic import atomic_output, write_atomic
-from openmocap.output.base import PartialFileWriter
+from openmocap.output.atomic import atomic_output, write_atomic, write_problem
+from openmocap.output.base import PartialFileWriter, publish_partial
 from openmocap.types import Markers3D, MarkerTable
 
 HEADER_KEYS = (
@@ -203,9 +203,13 @@ class TRCWriter(PartialFileWriter):
         try:
             self._file = open(self.partial_path, "wb")
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror}") from None
-        self._file.write(header)
-        self._file.flush()
+            raise InputError(self.path, write_problem(err)) from None
+        try:
+            self._file.write(header)
+            self._file.flush()
+        except OSError as err:
+            self.abort()
+            raise InputError(self.path, write_problem(err)) from None
 
     def write(self, markers: Markers3D) -> None:
         if markers.names != self.names:
@@ -233,15 +237,20 @@ class TRCWriter(PartialFileWriter):
             if self.fsync:
                 os.fsync(self._file.fileno())
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+            raise InputError(self.path, write_problem(err)) from None
         self.n_frames += 1
         self._widths[-1][1] += 1
 
     def close(self) -> None:
+        """Publish ``path``; on an error (raised as :class:`InputError` naming ``path``) neither
+        ``path`` nor the partial file is left (an interrupt keeps the partial file)."""
         if self._file is None:
             return
-        self._file.close()
-        self._file = None
+        file, self._file = self._file, None
+        publish_partial(self.path, self.partial_path, lambda: self._publish(file))
+
+    def _publish(self, file) -> None:
+        file.close()
         header = trc_header(self.path.name, self.names, self.rate, self.units, self.n_frames)
         with atomic_output(self.path) as out, open(self.partial_path, "rb") as rows:
             out.write(header.encode())
@@ -254,7 +263,6 @@ class TRCWriter(PartialFileWriter):
                 pad = b"\t" * (3 * (n - width)) + b"\n"
                 for _ in range(count):
                     out.write(rows.readline()[:-1] + pad)
-        self.partial_path.unlink(missing_ok=True)
 
 
 def write_trc(path: str | Path, table: MarkerTable, *, decimals: int | None = None) -> None:
