@@ -194,6 +194,11 @@ class FrameSpool:
 
 def read_spool(path: str | Path) -> Samples:
     """Every complete frame of a spool file (a crash may have cut the last one)."""
+    return read_spool_torn(path)[0]
+
+
+def read_spool_torn(path: str | Path) -> tuple[Samples, int]:
+    """:func:`read_spool` and the bytes after its last complete block (a block a crash cut)."""
     path = Path(path)
     try:
         raw = path.read_bytes()
@@ -235,7 +240,7 @@ def read_spool(path: str | Path) -> Samples:
             pos += count * block.itemsize
         else:
             raise InputError(path, f"bad block at byte {pos}")
-    return _assemble(names, rate, units, runs)
+    return _assemble(names, rate, units, runs), len(raw) - pos
 
 
 def _assemble(names: list[str], rate: float, units: str,

@@ -39,6 +39,11 @@ def _check_names(names: list[str]) -> None:
         raise ValueError(f"marker names repeat: {names}")
 
 
+def names_line(names: list[str]) -> str:
+    """Line 4 of a TRC header: ``Frame#``, ``Time``, each name and two empty fields."""
+    return "\t".join(["Frame#", "Time", *(f"{name}\t\t" for name in names)]) + "\n"
+
+
 def trc_header(file_name: str, names: list[str], rate: float, units: str, n_frames: int) -> str:
     """The five header lines of a TRC file, each ending in a newline."""
     rate_text = f"{rate:.10g}"
@@ -49,7 +54,7 @@ def trc_header(file_name: str, names: list[str], rate: float, units: str, n_fram
             f"PathFileType\t4\t(X/Y/Z)\t{file_name}",
             "\t".join(HEADER_KEYS),
             "\t".join(str(v) for v in values),
-            "\t".join(["Frame#", "Time", *(f"{name}\t\t" for name in names)]),
+            names_line(names)[:-1],
             "\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, len(names) + 1)),
         )
     )
@@ -174,8 +179,10 @@ class TRCWriter(PartialFileWriter):
     whose ``markers.names`` extends the writer's names adds those columns
     from then on; :meth:`close` writes the header with every name and pads
     the earlier rows with empty fields (missing), so every row has
-    ``2 + 3 n`` fields. The partial file's header keeps the names known when
-    it was opened (its longer rows read fine: extra fields are ignored).
+    ``2 + 3 n`` fields. In the partial file, the rows after a growth follow a
+    line that names all the markers from then on, as line 4 of the header
+    does (:func:`names_line`): :func:`read_trc` reads it, and ``openmocap
+    repair`` (:mod:`openmocap.output.repair`) makes the final file from it.
     """
 
     suffix = ".trc"
@@ -223,6 +230,13 @@ class TRCWriter(PartialFileWriter):
         if names[: len(self.names)] != self.names:
             raise ValueError("new names must extend the writer's names")
         _check_names(list(names))
+        if self._file is None:
+            raise ValueError(f"{self.path}: grow after close or abort")
+        try:  # the partial file names its new columns (for openmocap repair)
+            self._file.write(names_line(names).encode())
+            self._file.flush()
+        except OSError as err:
+            raise InputError(self.path, write_problem(err)) from None
         self.names = list(names)
         self._rows = _Rows(len(self.names), self.rate, self._decimals)
         self._widths.append([len(self.names), 0])
@@ -256,7 +270,9 @@ class TRCWriter(PartialFileWriter):
             out.write(header.encode())
             rows.seek(self._header_size)
             n = len(self.names)
-            for width, count in self._widths:
+            for run, (width, count) in enumerate(self._widths):
+                if run:
+                    rows.readline()  # the names line of a growth
                 if width == n:
                     shutil.copyfileobj(rows, out, 1 << 20)
                     break
@@ -285,7 +301,9 @@ def read_trc(path: str | Path, *, zeros_missing: bool = False) -> MarkerTable:
     Tolerates what real files hold: blank fields and ``NaN`` tokens (any case)
     for missing markers, CRLF line endings, trailing tabs and spaces, blank
     lines, short or long rows, header counts (NumFrames, NumMarkers) that are
-    wrong, and no final newline. Markers are the names on line 4; frames are
+    wrong, and no final newline. Markers are the names on line 4, and those of
+    a later names line (``Frame#``, ``Time``, names: what :class:`TRCWriter`'s
+    partial file holds after markers appeared), missing before it; frames are
     the data rows in file order. With ``zeros_missing``, a marker whose three
     coordinates are exactly 0 is missing too (some exporters write that).
 
@@ -321,11 +339,17 @@ def read_trc(path: str | Path, *, zeros_missing: bool = False) -> MarkerTable:
     # Line 5 holds X1 Y1 Z1 ...; a file without it starts its data there.
     first = lines[4].split("\t", 1)[0].strip()
     start = 4 if first and _parses(first) else 5
-    values, times = [], []
+    values, times, grew = [], [], False
     for number, line in enumerate(lines[start:], start=start + 1):
         if not line.strip():
             continue
         tokens = line.split("\t")
+        if tokens[0].strip() == "Frame#":  # a partial file's names line: markers from here on
+            grown = [name.strip() for name in tokens[2:] if name.strip()]
+            if grown[:len(names)] != names:
+                raise InputError(f"{path}:{number}", "these names do not extend the earlier ones")
+            names, n_values, grew = grown, 3 * len(grown), True
+            continue
         times.append(_number(tokens[1]) if len(tokens) > 1 else math.nan)
         coords = tokens[2 : 2 + n_values]
         coords += [""] * (n_values - len(coords))
@@ -334,7 +358,13 @@ def read_trc(path: str | Path, *, zeros_missing: bool = False) -> MarkerTable:
         except ValueError:
             bad = next(t for t in coords if t.strip() and not _parses(t))
             raise InputError(f"{path}:{number}", f"not a number: {bad.strip()!r}") from None
-    xyz = np.array(values, dtype=np.float64).reshape(len(values), len(names), 3)
+    if grew:  # rows before a growth are shorter
+        xyz = np.full((len(values), n_values), np.nan)
+        for row, coords in enumerate(values):
+            xyz[row, :len(coords)] = coords
+    else:
+        xyz = np.array(values, dtype=np.float64)
+    xyz = xyz.reshape(len(values), len(names), 3)
     if zeros_missing:
         xyz[(xyz == 0).all(axis=2)] = np.nan
     return MarkerTable(names, xyz, _rate(path, header, times), header.get("Units") or "mm")
