@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from openmocap.errors import InputError
-from openmocap.output.base import MarkerWriter
+from openmocap.output.atomic import write_problem
+from openmocap.output.base import MarkerWriter, camera_use, publish_partial
 from openmocap.types import Markers3D, MarkerTable
 
 MAGIC = b"OPENMOCAP-SPOOL 2 "
@@ -193,6 +194,11 @@ class FrameSpool:
 
 def read_spool(path: str | Path) -> Samples:
     """Every complete frame of a spool file (a crash may have cut the last one)."""
+    return read_spool_torn(path)[0]
+
+
+def read_spool_torn(path: str | Path) -> tuple[Samples, int]:
+    """:func:`read_spool` and the bytes after its last complete block (a block a crash cut)."""
     path = Path(path)
     try:
         raw = path.read_bytes()
@@ -234,7 +240,7 @@ def read_spool(path: str | Path) -> Samples:
             pos += count * block.itemsize
         else:
             raise InputError(path, f"bad block at byte {pos}")
-    return _assemble(names, rate, units, runs)
+    return _assemble(names, rate, units, runs), len(raw) - pos
 
 
 def _assemble(names: list[str], rate: float, units: str,
@@ -249,11 +255,12 @@ def _assemble(names: list[str], rate: float, units: str,
     start = 0
     for width, records in runs:
         rows = slice(start, start + len(records))
-        xyz[rows, :width] = records["xyz"].reshape(-1, width, 3)
-        residual[rows, :width] = records["residual"].reshape(-1, width)
-        n_cameras[rows, :width] = records["n_cameras"].reshape(-1, width)
-        mask[rows, :width] = records["mask"].reshape(-1, width)
-        filled[rows, :width] = records["filled"].reshape(-1, width)
+        count = len(records)  # explicit: a run without markers has empty records
+        xyz[rows, :width] = records["xyz"].reshape(count, width, 3)
+        residual[rows, :width] = records["residual"].reshape(count, width)
+        n_cameras[rows, :width] = records["n_cameras"].reshape(count, width)
+        mask[rows, :width] = records["mask"].reshape(count, width)
+        filled[rows, :width] = records["filled"].reshape(count, width)
         start += len(records)
     return Samples(MarkerTable(list(names), xyz, rate, units), residual, n_cameras, mask, filled)
 
@@ -282,7 +289,7 @@ class SpooledWriter(MarkerWriter):
             self._spool: FrameSpool | None = FrameSpool(
                 self.partial_path, self.names, self.rate, units, fsync=fsync)
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror}") from None
+            raise InputError(self.path, write_problem(err)) from None
 
     @property
     def n_frames(self) -> int:
@@ -303,7 +310,7 @@ class SpooledWriter(MarkerWriter):
         missing = ~np.isfinite(xyz).all(axis=1)
         filled = np.zeros(m, bool) if filled is None else np.asarray(filled, bool).reshape(m)
         filled = filled & ~missing
-        cameras = np.asarray(markers.cameras, dtype=bool).reshape(m, -1)
+        cameras = camera_use(markers.cameras, m)
         gone = missing | filled
         try:
             self._spool.append(
@@ -314,7 +321,7 @@ class SpooledWriter(MarkerWriter):
                 filled,
             )
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+            raise InputError(self.path, write_problem(err)) from None
 
     def grow(self, names: list[str]) -> None:
         """Add the markers ``names[len(self.names):]`` for the frames written from now on."""
@@ -328,7 +335,7 @@ class SpooledWriter(MarkerWriter):
         try:
             self._spool.grow(names)
         except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
+            raise InputError(self.path, write_problem(err)) from None
         self.names = names
 
     @abstractmethod
@@ -340,11 +347,8 @@ class SpooledWriter(MarkerWriter):
             return
         self._spool.close()
         self._spool = None
-        try:
-            self.publish(read_spool(self.partial_path))
-        except OSError as err:
-            raise InputError(self.path, f"cannot write: {err.strerror or err}") from None
-        self.partial_path.unlink(missing_ok=True)
+        publish_partial(self.path, self.partial_path,
+                        lambda: self.publish(read_spool(self.partial_path)))
 
     def abort(self, keep_partial: bool = False) -> None:
         if self._spool is None:
