@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from openmocap.errors import InputError, UnusableResult
+from openmocap.output.atomic import check_output
 from openmocap.settings import Settings
 
 OK, FAILED, SKIPPED = "ok", "failed", "skipped"
@@ -373,6 +374,8 @@ def run_batch(
             reports[i] = TakeReport(take, output, SKIPPED)
         else:
             todo.append(i)
+    for i in todo:  # before any work
+        check_output(outputs[i])
     own_cluster = None
     if client is None and todo:
         from distributed import Client

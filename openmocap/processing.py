@@ -19,6 +19,7 @@ from openmocap.cameras.playback import PlaybackCamera
 from openmocap.core import Core, RunSummary
 from openmocap.errors import InputError, UnusableResult
 from openmocap.labels.labels_file import Labels, label_names, read_labels
+from openmocap.output.atomic import check_output
 from openmocap.output.base import MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.reconstruction.outcome import Outcome
@@ -178,8 +179,7 @@ def process_take(
     naming = tracks_mode and (bool(clicks) or marker_model is not None)
     writer_class = load_class("writer", fmt, "--format")
     output = Path(output) if output else default_output(take.path, writer_class.suffix)
-    if not output.parent.is_dir():
-        raise InputError(output, "output folder does not exist")
+    check_output(output)
     cameras = [PlaybackCamera(take, name, n_frames) for name in take.cameras]
     _check_sizes(cameras, rig, calibration_path)
     warnings += _labels_outside(clicks, cameras, labels_path)

@@ -116,3 +116,25 @@ def test_process_into_a_folder_names_it_and_leaves_nothing(fmt: str, small_take:
     assert message.startswith(f"openmocap: error: {out}: ") and "\n" not in message, message
     assert ".tmp" not in message and ".partial" not in message, message
     assert files(tmp_path) == ["out", "walk"] and files(out) == []
+
+
+def test_the_output_is_checked_before_any_frame_is_processed(small_take: Path) -> None:
+    """A folder as ``-o`` was found only after the whole take had been processed."""
+    from openmocap.processing import process_take
+
+    folder = small_take.with_name("a_folder")
+    folder.mkdir()
+    frames = []
+    with pytest.raises(InputError, match="is a folder"):
+        process_take(small_take, folder, on_frame=lambda done, total: frames.append(done))
+    assert frames == []
+    assert sorted(p.name for p in small_take.parent.iterdir()) == ["a_folder", "walk"]
+
+
+def test_batch_checks_every_output_before_any_take(small_take: Path) -> None:
+    from openmocap.cli import main
+
+    out = small_take.with_name("out")
+    (out / "walk.trc").mkdir(parents=True)  # where the take's output would go
+    assert main(["batch", str(small_take), "-o", str(out), "--quiet"]) == 2
+    assert [p.name for p in out.iterdir()] == ["walk.trc"]

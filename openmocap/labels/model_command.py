@@ -19,6 +19,7 @@ from typing import Any
 
 from openmocap.errors import InputError
 from openmocap.labels.names import UNNAMED
+from openmocap.output.atomic import check_output
 
 
 def add_parser(subparsers: Any) -> None:
@@ -39,8 +40,7 @@ def _learn(args: argparse.Namespace) -> int:
     from openmocap.labels.model import MarkerModel, load_model
 
     source: Path = args.source
-    if not args.output.parent.is_dir():
-        raise InputError(args.output, "output folder does not exist")
+    check_output(args.output)
     names, xyz = _named_markers(source, args.model)
     keep = [j for j, n in enumerate(names) if not UNNAMED.fullmatch(n)]
     if len(keep) < 3:
