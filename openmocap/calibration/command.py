@@ -19,6 +19,13 @@ The report (per-camera RMS, samples, image coverage) is printed and saved as
 a PNG beside the output (``calibration.png`` for ``calibration.toml``). Bad
 input raises :class:`~openmocap.errors.InputError` before anything is
 written; the calibration file is written atomically.
+
+A result the data cannot determine (:mod:`~openmocap.calibration.check`: it
+would not load, reprojects its own observations badly, ends a parameter at its
+search bound, puts points behind a camera) raises
+:class:`~openmocap.errors.UnusableResult` (exit status 3) with the likely cause
+and nothing written; with ``--force`` the files are written, the warning stays
+and the exit status is still 3.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from openmocap.errors import InputError
+from openmocap.errors import InputError, UnusableResult
 
 EXIT_OK = 0
 METHODS = ("wand", "de", "chessboard")
@@ -56,7 +63,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output or report")
     p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--threshold", type=int, default=None, help="detection threshold 0-255")
-    p.add_argument("--settings", type=Path, default=None, help="settings TOML (its [detection])")
+    p.add_argument("--settings", type=Path, default=None,
+                   help="settings TOML (its [detection], and [reconstruction] max_residual_px "
+                   "for the check of the result)")
+    p.add_argument("--force", action="store_true",
+                   help="write the calibration even when the check finds it unusable (the "
+                   "warning stays and the exit status is still 3)")
 
     wand = p.add_argument_group("wand")
     wand.add_argument("--floor", type=Path, default=None, metavar="FLOOR_TAKE",
@@ -101,34 +113,49 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(output, "output folder does not exist")
     if args.frames is not None and args.frames < 1:
         raise InputError("--frames", f"must be at least 1, got {args.frames}")
+    problems: list[str] = []
     if args.method == "de":
-        calibration, report = _run_de(args)
+        calibration, report, problems = _run_de(args)
     elif args.method == "chessboard":
         calibration, report = _run_chessboard(args)
     else:
-        calibration, report = _run_wand(args)
+        calibration, report, problems = _run_wand(args)
     from openmocap.calibration.io import save_calibration
 
+    if not args.quiet:
+        print(report.text(), file=sys.stderr)
+    if problems and not args.force:
+        raise UnusableResult(f"{output} not written: {problems[0]} (--force writes it anyway)")
     save_calibration(calibration, output)
     figure = output.with_suffix(".png")
     report.save_figure(figure)
     if not args.quiet:
-        print(report.text(), file=sys.stderr)
         print(f"wrote {output} and {figure}", file=sys.stderr)
+    if problems:
+        raise UnusableResult(f"{output} is not usable: {problems[0]}")
     return EXIT_OK
 
 
-def _detection(args: argparse.Namespace):  # -> DetectionSettings
+def _settings(args: argparse.Namespace):  # -> Settings
     from openmocap.settings import Settings
 
     settings = Settings.load(args.settings) if args.settings else Settings()
     if args.threshold is not None:
         settings.update({"detection": {"threshold": args.threshold}}, "--threshold")
-    return settings.detection
+    return settings
+
+
+def _detection(args: argparse.Namespace):  # -> DetectionSettings
+    return _settings(args).detection
+
+
+def _max_residual_px(args: argparse.Namespace) -> float:
+    return float(_settings(args).reconstruction.max_residual_px)
 
 
 def _run_wand(args: argparse.Namespace):
     from openmocap.calibration.bundle import WandOptions, calibrate_wand
+    from openmocap.calibration.check import wand_problems
     from openmocap.calibration.floor import transform
     from openmocap.calibration.io import load_calibration
     from openmocap.calibration.wand import check_wand_samples, wand_samples_from_pois
@@ -164,7 +191,7 @@ def _run_wand(args: argparse.Namespace):
     else:
         report.notes.append("no --floor: +Z is up from the cameras' mean vertical, the origin "
                             "is the centre of the wand's volume")
-    return calibration, report
+    return calibration, report, wand_problems(calibration, report, _max_residual_px(args))
 
 
 def _floor(take, calibration, args: argparse.Namespace, detection):  # noqa: ANN001
@@ -185,6 +212,7 @@ def _floor(take, calibration, args: argparse.Namespace, detection):  # noqa: ANN
 
 
 def _run_de(args: argparse.Namespace):
+    from openmocap.calibration.check import de_problems
     from openmocap.calibration.differential_evolution import DEParameters, calibrate_two_cameras
     from openmocap.calibration.floor import mean_image, static_blobs
     from openmocap.labels.labels_file import bind_labels, read_labels
@@ -225,7 +253,8 @@ def _run_de(args: argparse.Namespace):
                                                     (cameras[0], cameras[1]), parameters,
                                                     bar.fraction)
     report.notes.append(f"{len(common)} markers labelled in both cameras")
-    return calibration, report
+    problems = de_problems(calibration, report, p1, p2, parameters, _max_residual_px(args))
+    return calibration, report, problems
 
 
 def _run_chessboard(args: argparse.Namespace):

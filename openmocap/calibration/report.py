@@ -5,11 +5,12 @@ called with the fraction done (0 to 1) now and then, and returning True
 cancels the work, which then raises :class:`Cancelled`. A command line shows
 a bar from it, a GUI a dialog with a Cancel button.
 
-:class:`CalibrationReport` says how good a calibration is and where to wave
-more: per camera the RMS reprojection error, the samples used and how much
-of the image they cover. :meth:`CalibrationReport.text` is what the command
-line prints; :meth:`CalibrationReport.figure` draws it (with OpenCV, one
-panel per camera: the image area, the samples, the empty grid cells).
+:class:`CalibrationReport` says how good a calibration is and where more
+observations are needed: per camera the RMS reprojection error, the samples
+used and how much of the image they cover (the advice fits the method: wave
+the wand, label markers, show the board). :meth:`CalibrationReport.text` is
+what the command line prints; :meth:`CalibrationReport.figure` draws it (with
+OpenCV, one panel per camera: the image area, the samples, the empty grid cells).
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ Progress = Callable[[float], bool]
 
 COVERAGE_GRID = (8, 6)
 """Cells across and down the image counted for coverage."""
+
+
+COVERAGE_ADVICE = {
+    "wand": "wave more",
+    "differential evolution": "label markers",
+    "chessboard": "show the board",
+}
+"""What to do about thin coverage, by method (no wand without a wand)."""
 
 
 class Cancelled(Exception):
@@ -96,8 +105,9 @@ class CalibrationReport:
             lines.append(f"  wand length {self.wand_mean_mm:.2f} mm, std {self.wand_std_mm:.3f} mm")
         thin = [c.name for c in self.cameras if c.coverage < 0.5]
         if thin:
-            lines.append(f"  wave more where the figure's cells are empty: {', '.join(thin)} "
-                         "cover less than half the image")
+            lines.append(f"  {COVERAGE_ADVICE.get(self.method, 'cover more of the image')} "
+                         f"where the figure's cells are empty: {', '.join(thin)} cover less "
+                         "than half the image")
         lines.extend(f"  {note}" for note in self.notes)
         return "\n".join(lines)
 
