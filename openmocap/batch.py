@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -328,9 +329,9 @@ def run_batch(
 
     Outputs go to ``out_dir`` (created), else beside each take. ``resume``
     skips the takes whose output exists. ``progress`` shows a bar over the
-    takes on stderr. ``on_done(report)`` is called as each take ends (in this
-    thread). Bad options raise :class:`InputError`; a take's failure is its
-    report's.
+    takes on stderr when it is a terminal. ``on_done(report)`` is called as
+    each take ends (in this thread). Bad options raise :class:`InputError`;
+    a take's failure is its report's.
     """
     options = options or BatchOptions()
     takes = [Path(t).resolve() for t in takes]
@@ -365,10 +366,10 @@ def run_batch(
             own_cluster = local_cluster(workers, retries)
             client = Client(own_cluster)
     bar = None
-    if progress:
+    if progress and _stderr_is_terminal():  # progress output goes to a terminal only
         from tqdm import tqdm
 
-        bar = tqdm(total=len(takes), desc="batch", unit="take", leave=False,
+        bar = tqdm(total=len(takes), desc="batch", unit="take", leave=False, file=sys.stderr,
                    initial=len(takes) - len(todo))
     try:
         n_workers = len(client.nthreads()) if client is not None else 0
@@ -389,6 +390,14 @@ def run_batch(
             client.close()
     return BatchResult([reports[i] for i in range(len(takes))], n_workers,
                        time.perf_counter() - began)
+
+
+def _stderr_is_terminal() -> bool:
+    """Whether stderr is a terminal (not a file, a pipe or closed)."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
 
 
 def _check_options(options: BatchOptions, chunking: Chunking | None) -> None:

@@ -306,35 +306,72 @@ def _gui(args: argparse.Namespace) -> int:
 class _progress:
     """A tqdm bar on stderr that also serves as a render progress callback.
 
-    If nothing has moved after :data:`SLOW_START_S`, it says why: the first run after
-    installing compiles the numeric kernels.
+    Progress output goes to a terminal only (SPEC section 5): when stderr is not one
+    (a file, a pipe) there is no bar and no notice at all. On a terminal, if nothing has
+    moved after :data:`SLOW_START_S`, it says why, once per run: the first run after
+    installing compiles the numeric kernels. The bar's clock (its rate and ETA) starts
+    when the first unit of work is done, so the wait before it promises nothing.
     """
+
+    noted = False
+    """The compile notice has been shown in this process."""
 
     def __init__(self, what: str, unit: str, total: int | None = None) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=total, desc=what, unit=unit, file=sys.stderr, leave=False)
-        self._note = threading.Timer(SLOW_START_S, self._slow_start)
-        self._note.daemon = True
-        self._note.start()
+        self.on_terminal = self.is_terminal(sys.stderr)
+        self.bar = tqdm(total=total, desc=what, unit=unit, file=sys.stderr, leave=False,
+                        disable=not self.on_terminal)
+        self.n = 0
+        """Units done (kept here too: a disabled tqdm counts nothing)."""
+        self._note: threading.Timer | None = None
+        if self.on_terminal and not _progress.noted:
+            self._note = threading.Timer(SLOW_START_S, self._slow_start)
+            self._note.daemon = True
+            self._note.start()
 
     def _slow_start(self) -> None:
-        if self.bar.n == 0:
+        if self.on_terminal and self.n == 0 and not _progress.noted:
+            _progress.noted = True
             self.bar.write("openmocap: starting (the first run after installing compiles the "
                            "numeric kernels: about a minute, once)", file=sys.stderr)
 
     def __call__(self, done: int, total: int) -> None:
         self.bar.total = total
-        self.update(done - self.bar.n)
+        self.update(done - self.n)
+
+    def set(self, done: int) -> None:
+        """Move the bar to ``done`` units."""
+        self.update(done - self.n)
 
     def update(self, n: int) -> None:
-        if n:
+        """``n`` more units done."""
+        if n <= 0:
+            return
+        if self._note is not None:
             self._note.cancel()
-        self.bar.update(n)
+        if self.n == 0 and self.on_terminal:
+            # The first unit may have waited for compilation: start the clock now, counting
+            # it as done before the start, so the rate and ETA come from real work.
+            self.bar.reset(total=self.bar.total)
+            self.bar.initial = self.bar.n = self.bar.last_print_n = n
+            self.bar.refresh()
+        else:
+            self.bar.update(n)
+        self.n += n
 
     def close(self) -> None:
-        self._note.cancel()
+        if self._note is not None:
+            self._note.cancel()
         self.bar.close()
+
+    @staticmethod
+    def is_terminal(stream: object) -> bool:
+        """Whether ``stream`` is a terminal (False for files, pipes and closed streams)."""
+        try:
+            return bool(stream.isatty())  # type: ignore[attr-defined]
+        except (AttributeError, ValueError, OSError):
+            return False
 
 
 if __name__ == "__main__":
