@@ -318,14 +318,16 @@ def detect_take_pois(
 
 
 class _Bar:
-    """A tqdm bar on stderr (or nothing with ``quiet``) feeding the progress callbacks."""
+    """The command line's progress bar (:class:`openmocap.cli._progress`: on a terminal only,
+    its clock starting with the first unit done), or nothing with ``quiet``, feeding the
+    progress callbacks."""
 
     def __init__(self, quiet: bool, what: str, unit: str, total: int | None = None) -> None:
         self.bar = None
         if not quiet:
-            from tqdm import tqdm
+            from openmocap.cli import _progress
 
-            self.bar = tqdm(total=total, desc=what, unit=unit, file=sys.stderr, leave=False)
+            self.bar = _progress(what, unit, total)
 
     def __enter__(self) -> _Bar:
         return self
@@ -344,6 +346,5 @@ class _Bar:
     def fraction(self, done: float) -> bool:
         """A :data:`~openmocap.calibration.report.Progress` callback; never cancels."""
         if self.bar is not None:
-            self.bar.n = round(100 * done)
-            self.bar.refresh()
+            self.bar.set(round(100 * done))
         return False
