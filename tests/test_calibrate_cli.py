@@ -11,7 +11,7 @@ import pytest
 import tomli_w
 
 from openmocap.calibration.camera import Calibration, CameraModel
-from openmocap.calibration.io import load_calibration
+from openmocap.calibration.io import load_calibration, save_calibration
 from openmocap.calibration.report import compare_to_truth
 from openmocap.cli import main
 from openmocap.motion.sources import Motion
@@ -230,3 +230,53 @@ def test_chessboard_intrinsics(tmp_path):
     assert camera.K[0, 0] == pytest.approx(770.0, rel=0.005)
     np.testing.assert_allclose(camera.K[:2, 2], [322.0, 238.0], atol=3.0)
     assert camera.dist[0] == pytest.approx(-0.08, abs=0.02)
+
+
+# ---------------------------------------------------------------------------------------------
+# An unusable result: a one-line warning, exit status 3, nothing written without --force
+
+
+def _unusable(argv: list[str], capsys: pytest.CaptureFixture[str], output: Path) -> str:
+    """Run the command, expect exit 3 and no output file, return the one-line warning."""
+    assert main(argv) == 3
+    err = capsys.readouterr().err
+    warning = err.strip().splitlines()[-1]
+    assert warning.startswith("openmocap: warning: ") and "not written" in warning
+    assert not output.exists() and not output.with_suffix(".png").exists()
+    assert not list(output.parent.glob(f".{output.name}*"))
+    return err
+
+
+@pytest.fixture(scope="module")
+def facing(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``openmocap render --cameras 2``: the two cameras face each other across the walk,
+    where a shared focal length cannot be found from two views; the take's labels."""
+    return render_take(tmp_path_factory.mktemp("facing") / "take", n_cameras=2, n_frames=2)
+
+
+def test_de_that_the_labels_cannot_determine_exits_3(facing, tmp_path, capsys):
+    out = tmp_path / "de.toml"
+    argv = ["calibrate", str(facing), "--method", "de", "--labels", str(facing / "labels.toml"),
+            "-o", str(out)]
+    err = _unusable(argv, capsys, out)
+    warning = err.strip().splitlines()[-1]
+    assert "--force" in warning
+    assert any(cause in warning for cause in ("search bound", "behind", "do not determine",
+                                              "reproject"))
+    assert "wave" not in err  # no wand in this method
+    # --force writes it, and the warning and the exit status stay.
+    assert main([*argv, "--force", "--quiet"]) == 3
+    assert "openmocap: warning: " in capsys.readouterr().err
+    load_calibration(out)
+
+
+def test_wand_with_wrong_intrinsics_exits_3(takes, tmp_path, capsys):
+    rig = walking_rig(3, 0)
+    for camera in rig.cameras:
+        camera.K[:2, :2] *= 1.25  # another lens's focal length, held fixed
+    wrong = tmp_path / "intrinsics.toml"
+    save_calibration(rig, wrong)
+    out = tmp_path / "calibration.toml"
+    err = _unusable(["calibrate", str(takes["wand"]), "--intrinsics", str(wrong), "-o", str(out),
+                     "--quiet"], capsys, out)
+    assert "reprojects by more than" in err and "intrinsics" in err

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from openmocap.calibration.camera import Calibration, CameraModel
+from openmocap.calibration.check import de_problems
 from openmocap.calibration.differential_evolution import (
     PENALTY,
     DECalibrator,
@@ -170,3 +171,45 @@ def test_calibrator_interface_uses_points_seen_by_both():
     assert calibrator.report.cameras[0].samples == 11
     assert distance_spread(calibration, observations[0, 1:], observations[1, 1:],
                            markers[1:]) < 0.01
+
+
+# ---------------------------------------------------------------------------------------------
+# The honesty check: what the labelled markers cannot determine
+
+
+def _problems(p1: np.ndarray, p2: np.ndarray, parameters: DEParameters) -> list[str]:
+    calibration, report = calibrate_two_cameras(p1, p2, (SIZE, SIZE), ("cam0", "cam1"),
+                                                parameters)
+    return de_problems(calibration, report, p1, p2, parameters, max_residual_px=2.0)
+
+
+def test_a_good_calibration_has_no_problems_and_a_determined_focal_length():
+    p1, p2 = (c.project(twelve_markers(3)) for c in two_cameras(25.0).cameras)
+    parameters = DEParameters(translation_range=2000.0, generations=150)
+    calibration, report = calibrate_two_cameras(p1, p2, (SIZE, SIZE), ("cam0", "cam1"),
+                                                parameters)
+    assert de_problems(calibration, report, p1, p2, parameters, 2.0) == []
+    assert 0 < report.focal_std_px < 0.1 * calibration.cameras[0].K[0, 0]
+    assert np.linalg.norm(calibration.cameras[1].rvec) <= np.pi
+
+
+def test_a_focal_length_at_its_search_bound_is_unusable():
+    p1, p2 = (c.project(twelve_markers()) for c in two_cameras(20.0).cameras)
+    problems = _problems(p1, p2, DEParameters(translation_range=2000.0, generations=150,
+                                              max_focal_px=650.0))  # the lens has 769 px
+    assert problems and "search bound (--max-focal 650 px)" in problems[0]
+
+
+def test_six_markers_check_nothing():
+    p1, p2 = (c.project(twelve_markers()[:6]) for c in two_cameras(20.0).cameras)
+    problems = _problems(p1, p2, DEParameters(translation_range=2000.0, generations=100))
+    assert any("fit any calibration exactly" in p for p in problems)
+
+
+def test_a_model_that_does_not_fit_its_markers_is_unusable():
+    rig = two_cameras(20.0)
+    markers = twelve_markers()
+    p1, p2 = (c.project(markers) for c in rig.cameras)
+    p2 = p2 + np.random.default_rng(4).normal(0, 3.0, p2.shape)  # labels 3 px off
+    problems = _problems(p1, p2, DEParameters(translation_range=2000.0, generations=150))
+    assert problems and any("reproject" in p or "determine" in p for p in problems)

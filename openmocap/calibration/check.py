@@ -14,7 +14,8 @@ likely cause and what to do), or nothing when it is usable:
   the fit used (with few markers it fits its own points better than new ones);
 * a parameter the search holds in a box must not end at (or within
   :data:`BOUND_MARGIN` of the range of) its bound: the optimum lies beyond,
-  or the data does not fix it at all;
+  or the data does not fix it at all; nor may the focal length's standard
+  deviation from the fit exceed :data:`MAX_FOCAL_SPREAD` of it;
 * the points must lie in front of every camera that saw them.
 """
 
@@ -31,7 +32,10 @@ from openmocap.errors import InputError
 
 BOUND_MARGIN = 0.005
 """A parameter within this fraction of its search range of a bound has ended at it."""
-DE_UNKNOWNS_PER_POINT, DE_UNKNOWNS = 3, 6
+MAX_FOCAL_SPREAD = 0.2
+"""The largest usable standard deviation of an estimated focal length, as a fraction of it
+(well-placed markers give a few %)."""
+DE_UNKNOWNS = 6
 """The two-view fit's unknowns: 3 per marker, and f, the rotation and t's direction (|t| is
 the free scale)."""
 
@@ -115,6 +119,13 @@ def de_problems(calibration: Calibration, report: CalibrationReport, p1: np.ndar
             "markers cannot determine it (cameras facing each other, too few or too flat a "
             f"set of markers){wider}; give --min-focal/--max-focal close around the lens's "
             "focal length, or calibrate with a wand (--method wand)")
+    spread = report.focal_std_px
+    if side is None and spread is not None and not spread <= MAX_FOCAL_SPREAD * focal:
+        problems.append(
+            f"the labelled markers do not determine the focal length ({focal:.0f} +/- "
+            f"{spread:.0f} px): the cameras' optical axes (nearly) meet, or the markers are "
+            f"too few or too flat{wider}; give --min-focal/--max-focal close around the "
+            "lens's focal length, or calibrate with a wand (--method wand)")
     dof = n - DE_UNKNOWNS
     limit = rms_limit_px(max_residual_px)
     if dof <= 0:

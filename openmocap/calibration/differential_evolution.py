@@ -46,6 +46,9 @@ from openmocap.errors import InputError
 
 STRATEGY = "rand1bin"
 PENALTY = 1e7
+CENTROID_NOISE_PX = 0.1
+"""A marker centroid's typical precision, px: the least noise the focal length's uncertainty
+is estimated with (a fit through few markers can leave smaller residuals than that)."""
 """Added to the cost of a candidate outside the bounds or with a point behind a camera (px)."""
 
 
@@ -246,8 +249,10 @@ def calibrate_two_cameras(
                          "in front of both cameras: widen the bounds or add generations")
     notes = [f"differential evolution: {generation[0]} generations of "
              f"{parameters.individuals}, cost {result.fun:.3f} px"]
+    focal_std = None
     if parameters.refine:
-        best = _refine(best, p1, p2, centre, (parameters.min_focal_px, parameters.max_focal_px))
+        best, focal_std = _refine(best, p1, p2, centre,
+                                  (parameters.min_focal_px, parameters.max_focal_px))
         notes.append(f"refined by least squares: cost {de_cost(best, p1, p2, centre, np.pi)[0]:.3f}"
                      " px")
     report_progress(callback, 1.0)
@@ -255,18 +260,25 @@ def calibrate_two_cameras(
     K = [[f, 0, centre[0]], [0, f, centre[1]], [0, 0, 1]]
     cameras = [CameraModel(names[0], sizes[0], K),
                CameraModel(names[1], sizes[1], K, np.zeros(5), r, t)]
-    notes.append(f"focal length {f:.1f} px; the reconstruction has no metric scale")
+    spread = f" +/- {focal_std:.1f}" if focal_std is not None else ""
+    notes.append(f"focal length {f:.1f}{spread} px; the reconstruction has no metric scale")
     calibration = Calibration(cameras, "mm", {"method": "differential-evolution",
                                               "scale": "arbitrary"})
     report = _report(calibration, p1, p2, time.perf_counter() - start, notes)
+    report.focal_std_px = focal_std
     calibration.metadata["error"] = round(report.rms_px, 4)
     return calibration, report
 
 
 def _refine(v: np.ndarray, p1: np.ndarray, p2: np.ndarray, centre: np.ndarray,
-            focal_bounds: tuple[float, float]) -> np.ndarray:
+            focal_bounds: tuple[float, float]) -> tuple[np.ndarray, float | None]:
     """Two-view bundle adjustment from candidate ``v`` (7,): f (within ``focal_bounds``), r,
-    the direction of t (|t| held) and the points free; returns the refined (7,)."""
+    the direction of t (|t| held) and the points free.
+
+    Returns the refined (7,), its rotation vector the shortest (``|r| <= pi``), and the
+    standard deviation of f (px) from the fit's covariance with the residuals' noise (at
+    least :data:`CENTROID_NOISE_PX`), None when it cannot be estimated.
+    """
     from scipy.optimize import least_squares
 
     f0, r0, t0 = v[0], v[1:4], v[4:7]
@@ -292,15 +304,36 @@ def _refine(v: np.ndarray, p1: np.ndarray, p2: np.ndarray, centre: np.ndarray,
 
     x0 = np.concatenate([[f0], r0, [0.0, 0.0], X0.ravel()])
     if not np.isfinite(x0).all():
-        return v
+        return v, None
     low = np.full(len(x0), -np.inf)
     high = np.full(len(x0), np.inf)
     low[0], high[0] = focal_bounds
     x0[0] = np.clip(x0[0], *focal_bounds)
     fit = least_squares(residuals, x0, bounds=(low, high), method="trf", x_scale="jac")
     f, r, t, _ = unpack(fit.x)
+    angle = np.linalg.norm(r)
+    if angle > np.pi:  # the same rotation the short way round
+        r = r * (1 - 2 * np.pi / angle)
     refined = np.concatenate([[f], r, t])
-    return refined if np.isfinite(refined).all() else v
+    if not np.isfinite(refined).all():
+        return v, None
+    return refined, _focal_std(fit.jac, fit.fun)
+
+
+def _focal_std(jac: np.ndarray, residuals: np.ndarray) -> float | None:
+    """Standard deviation of the first unknown (f, px) of a least-squares fit: its variance
+    ``sigma^2 (J^T J)^-1``, sigma from the residuals over the spare degrees of freedom (at
+    least :data:`CENTROID_NOISE_PX`); None without spare degrees of freedom."""
+    jac = np.asarray(jac, dtype=np.float64)
+    dof = jac.shape[0] - jac.shape[1]
+    if dof <= 0:
+        return None
+    sigma = max(float(np.sqrt(np.sum(residuals**2) / dof)), CENTROID_NOISE_PX)
+    # Columns scaled to unit length so the inverse is well conditioned.
+    norms = np.linalg.norm(jac, axis=0)
+    norms = np.where(norms > 0, norms, 1.0)
+    inverse = np.linalg.pinv((jac / norms).T @ (jac / norms))
+    return float(sigma * np.sqrt(max(inverse[0, 0], 0.0)) / norms[0])
 
 
 def _report(calibration: Calibration, p1: np.ndarray, p2: np.ndarray, seconds: float,

@@ -81,7 +81,9 @@ class CalibrationReport:
 
     ``wand_mean_mm`` and ``wand_std_mm`` are the lengths of the wand samples
     triangulated with the result (None for a method without a wand);
-    ``notes`` are lines worth telling the user (the floor, warnings).
+    ``notes`` are lines worth telling the user (the floor, warnings);
+    ``focal_std_px`` the standard deviation of an estimated shared focal length, px
+    (differential evolution), None when not estimated.
     """
 
     method: str
@@ -91,6 +93,7 @@ class CalibrationReport:
     wand_mean_mm: float | None = None
     wand_std_mm: float | None = None
     notes: list[str] = field(default_factory=list)
+    focal_std_px: float | None = None
 
     def text(self) -> str:
         """A table for the terminal."""
