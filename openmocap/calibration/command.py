@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from openmocap.errors import InputError, UnusableResult
+from openmocap.output.atomic import check_output
 
 EXIT_OK = 0
 METHODS = ("wand", "de", "chessboard")
@@ -108,9 +109,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """The ``calibrate`` command; returns the exit status."""
-    output = Path(args.output)
-    if not output.parent.is_dir():
-        raise InputError(output, "output folder does not exist")
+    output = check_output(args.output)
+    check_output(output.with_suffix(".png"))
     if args.frames is not None and args.frames < 1:
         raise InputError("--frames", f"must be at least 1, got {args.frames}")
     problems: list[str] = []
