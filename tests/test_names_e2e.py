@@ -60,6 +60,22 @@ def test_a_fast_take_keeps_its_labels_through_occlusion(hop: Path, tmp_path: Pat
     np.testing.assert_array_equal(table.xyz, read_trc(out).xyz[:, :len(table.names)])
 
 
+@pytest.mark.parametrize(("seed", "frames"), [(0, 100), (2, 300)])
+def test_three_cameras_give_no_wrong_names(seed: int, frames: int, tmp_path: Path) -> None:
+    """Two regressions of three-camera walks: a toe and an ankle swapped from frame 80 on (a
+    swap told by partners seen together for a few frames only), and the right hip named
+    left for a second (the left one, with fewer partners to fit, beat the tracker's name)."""
+    take = tmp_path / "walk"
+    assert main(["render", str(take), "--cameras", "3", "--frames", str(frames), "--seed",
+                 str(seed), "--quiet"]) == 0
+    out = tmp_path / "walk.trc"
+    assert main(["process", str(take), "-o", str(out), "--quiet"]) == 0
+    score = score_naming(take, out)
+    print(score.summary())
+    assert score.wrong_fraction <= 0.001
+    assert score.coverage >= 0.85
+
+
 def test_a_model_names_a_take_without_labels(gait: tuple[Path, Path], tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     take, model = gait

@@ -43,6 +43,8 @@ AMBIGUITY = 3.0
 """...and, when another name fits as many partners, this many times its fits."""
 PLACED_MM = 15.0
 SWAP_MARGIN = 3.0
+SWAP_EVIDENCE = 20
+"""Frames together a partner needs before its distance may say two markers are swapped."""
 STRONG = 1.0
 """A distance steady within this many times the noise while it turns is rigid for sure."""
 RIGID_FRAMES = 50
@@ -373,9 +375,12 @@ def swapped_frames(P: np.ndarray, a: int, b: int, expect: Expectation) -> np.nda
     """(F,) bool: frames where named markers ``a`` and ``b`` (columns of ``P`` (F, K, 3) mm)
     fit their rigid partners better with their names exchanged -- by at least
     ``SWAP_MARGIN`` tolerances over all the distances, and by half (two markers the tracker
-    swapped as they passed each other)."""
+    swapped as they passed each other). Only partners seen with them for ``SWAP_EVIDENCE``
+    frames or more count: a pair seen together for a moment may keep its distance by
+    chance."""
     both = np.isfinite(P[:, a]).all(axis=1) & np.isfinite(P[:, b]).all(axis=1)
-    near = expect.candidate[a] | expect.candidate[b]
+    partner = expect.candidate & (expect.n >= SWAP_EVIDENCE)
+    near = partner[a] | partner[b]
     near[[a, b]] = False
     others = np.flatnonzero(near)
     if not both.any() or len(others) == 0:
@@ -384,7 +389,7 @@ def swapped_frames(P: np.ndarray, a: int, b: int, expect: Expectation) -> np.nda
     db = np.linalg.norm(P[:, b, None, :] - P[:, others], axis=2)
 
     def misfit(d: np.ndarray, k: int) -> np.ndarray:
-        use = expect.candidate[k, others]
+        use = partner[k, others]
         gap = np.abs(d - expect.mean[k, others]) / np.maximum(expect.tol[k, others], 1e-9)
         return np.where(np.isfinite(gap) & use, np.minimum(gap, 10.0), 0.0).sum(axis=1)
 

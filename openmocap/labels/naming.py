@@ -222,7 +222,13 @@ def name_table(
     early = P.copy()
     early[start + max(SWAP_FRAMES, round(REFERENCE_S * rate)):] = np.nan
     _fix_swaps(frags, P, owner, Expectation.of_table(early, prior, noise_mm=noise), assign,
-               unassign, split)
+               unassign, split, before=start + max(SWAP_FRAMES, round(REFERENCE_S * rate)))
+
+    given = unnamed_names or []
+
+    def tracked(fr: Fragment) -> int:
+        """The name the tracker gave fragment ``fr``'s column, if a marker's (-1: none)."""
+        return index.get(given[fr.column], -1) if fr.column < len(given) else -1
 
     def settle() -> None:
         """Name, check, put swaps right, round after round until nothing changes."""
@@ -233,7 +239,7 @@ def name_table(
             for i in order:
                 fr = frags[i]
                 if fr.name < 0:
-                    a = _best_name(xyz, fr, P, owner, expect, _round)
+                    a = _best_name(xyz, fr, P, owner, expect, _round, tracked=tracked(fr))
                     if a >= 0:
                         assign(i, a)
                         changed = True
@@ -269,11 +275,10 @@ def name_table(
     # Last, the tracker's own names (a column named as a label), where the model has
     # nothing against them: evidence too thin to name a track is enough to keep a name
     # the tracker followed it with.
-    given = unnamed_names or []
     expect = expectation()
     for i in sorted(range(len(frags)), key=lambda i: -len(frags[i])):
         fr = frags[i]
-        a = index.get(given[fr.column], -1) if fr.column < len(given) else -1
+        a = tracked(fr)
         if fr.name < 0 and a >= 0 and (owner[fr.start:fr.stop, a] < 0).all() and (
                 _no_objection(xyz, fr, a, P, expect)):
             assign(i, a)
@@ -400,11 +405,20 @@ def _no_objection(xyz: np.ndarray, fr: Fragment, a: int, P: np.ndarray,
 
 
 def _best_name(xyz: np.ndarray, fr: Fragment, P: np.ndarray, owner: np.ndarray,
-               expect: Expectation, now: int, only: np.ndarray | None = None) -> int:
+               expect: Expectation, now: int, only: np.ndarray | None = None,
+               tracked: int = -1) -> int:
+    """The name fragment ``fr`` takes this round (-1: none yet). ``tracked`` is the name the
+    tracker follows its column with (-1: none): free and unobjected to, it wins; and another
+    name beats it only by fitting better on the partners the two share (the tracker kept
+    or took back that column by the same distances; the marker of the other side of a
+    symmetric segment, with fewer partners to fit, may fit as well)."""
     free = (owner[fr.start:fr.stop] < 0).all(axis=0)
     if only is not None:
         free &= only
     free[fr.banned(now)] = False
+    tracked = tracked if tracked >= 0 and free[tracked] else -1
+    if tracked >= 0 and _no_objection(xyz, fr, tracked, P, expect):
+        return tracked
     cand = np.flatnonzero(free & expect.candidate.any(axis=1))  # free names it can tell
     if len(cand) == 0:
         return -1
@@ -416,11 +430,27 @@ def _best_name(xyz: np.ndarray, fr: Fragment, P: np.ndarray, owner: np.ndarray,
     if k < 0:
         return -1
     a = int(cand[k])
+    if tracked >= 0 and a != tracked and not _fits_better(x, P[frames], a, tracked, expect):
+        a = tracked
     if not placed_where_expected(x, frames, a, P, expect) or (
             len(fr) < SHORT_FRAMES and not _tight(x, P[frames], a, expect)):
         fr.ban(a, now)
         return -1
     return a
+
+
+def _fits_better(x: np.ndarray, named: np.ndarray, a: int, b: int, expect: Expectation
+                 ) -> bool:
+    """Whether samples ``x`` (S, 3) fit name ``a`` better than ``b`` on the rigid partners
+    the two names share (seen in ``named`` (S, K, 3)): more of their distances agree."""
+    shared = np.flatnonzero(expect.candidate[a] & expect.candidate[b])
+    shared = shared[(shared != a) & (shared != b)]
+    if len(shared) == 0:
+        return True
+    fit, total, _, _, _ = candidate_scores(x, named, expect.rows(np.array([a, b])))
+    fit, total = fit[:, shared], total[:, shared]
+    share = fit.sum(axis=1) / np.maximum(total.sum(axis=1), 1)
+    return bool(total.sum() > 0 and share[0] > share[1])
 
 
 def _tight(x: np.ndarray, named: np.ndarray, a: int, expect: Expectation) -> bool:
@@ -436,9 +466,11 @@ def _tight(x: np.ndarray, named: np.ndarray, a: int, expect: Expectation) -> boo
     return bool(per_partner.max() <= 0.5)
 
 
-def _fix_swaps(frags, P, owner, expect, assign, unassign, split) -> bool:
+def _fix_swaps(frags, P, owner, expect, assign, unassign, split, before: int | None = None
+               ) -> bool:
     """Exchange the names of two named markers over each run of ``SWAP_FRAMES`` or more
-    frames where they fit better swapped (:func:`swapped_frames`). True when any were."""
+    frames where they fit better swapped (:func:`swapped_frames`), of the runs that begin
+    before frame ``before`` (None: all). True when any were."""
     K = P.shape[1]
     changed = False
     for a in range(K):
@@ -450,7 +482,7 @@ def _fix_swaps(frags, P, owner, expect, assign, unassign, split) -> bool:
                 continue
             edges = np.flatnonzero(np.diff(np.concatenate([[0], bad.astype(np.int8), [0]])))
             for s, e in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
-                if e - s < SWAP_FRAMES:
+                if e - s < SWAP_FRAMES or (before is not None and s >= before):
                     continue
                 pieces = {}
                 for name in (a, b):
