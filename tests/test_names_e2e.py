@@ -60,11 +60,15 @@ def test_a_fast_take_keeps_its_labels_through_occlusion(hop: Path, tmp_path: Pat
     np.testing.assert_array_equal(table.xyz, read_trc(out).xyz[:, :len(table.names)])
 
 
-@pytest.mark.parametrize(("seed", "frames"), [(0, 100), (2, 300)])
-def test_three_cameras_give_no_wrong_names(seed: int, frames: int, tmp_path: Path) -> None:
-    """Two regressions of three-camera walks: a toe and an ankle swapped from frame 80 on (a
-    swap told by partners seen together for a few frames only), and the right hip named
-    left for a second (the left one, with fewer partners to fit, beat the tracker's name)."""
+@pytest.mark.parametrize(("seed", "frames", "wrong"), [(0, 100, 0.001), (2, 300, 0.001),
+                                                      (3, 300, 0.002)])
+def test_three_cameras_give_no_wrong_names(seed: int, frames: int, wrong: float,
+                                           tmp_path: Path) -> None:
+    """Regressions of three-camera walks: a toe and an ankle swapped from frame 80 on (a
+    swap told by partners seen together for a few frames only: 2.0 % wrong); the right hip
+    named left for a second (the left one, with fewer partners to fit, beat the tracker's
+    name: 0.76 %); a wrist seen by one camera, its label followed in 2D onto the hip's POI
+    beside it, which took the labelled hip's track (2.8 %)."""
     take = tmp_path / "walk"
     assert main(["render", str(take), "--cameras", "3", "--frames", str(frames), "--seed",
                  str(seed), "--quiet"]) == 0
@@ -72,7 +76,7 @@ def test_three_cameras_give_no_wrong_names(seed: int, frames: int, tmp_path: Pat
     assert main(["process", str(take), "-o", str(out), "--quiet"]) == 0
     score = score_naming(take, out)
     print(score.summary())
-    assert score.wrong_fraction <= 0.001
+    assert score.wrong_fraction <= wrong
     assert score.coverage >= 0.85
 
 

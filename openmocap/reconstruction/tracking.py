@@ -359,11 +359,25 @@ class TrackingReconstructor(Reconstructor):
             users = _users(points.pois[:, p.camera], len(xy))
             k = users[row]
             if k >= 0 and track_ids[k] >= 0:
-                names.setdefault(int(track_ids[k]), {})[p.name] = 1
-                continue
+                held = self._label_of(int(track_ids[k]))
+                if held is None or held == p.name:
+                    names.setdefault(int(track_ids[k]), {})[p.name] = 1
+                    continue
+                # That point is another labelled marker's: the POI followed is now its (two
+                # markers close in this camera), not the label's to take.
             if p.frames_left > 0:
                 keep.append(p)
         self.pending = keep
+
+    def _label_of(self, track_id: int) -> str | None:
+        """The label whose column track ``track_id`` writes, if it writes one."""
+        tracks = self.tracks
+        row = int(tracks.rows(np.array([track_id]))[0])
+        column = int(tracks.column[row]) if row >= 0 else -1
+        if column < 0:
+            return None
+        name = tracks.columns[column]
+        return name if any(name in table for table in self.clicks.values()) else None
 
     # --- output -----------------------------------------------------------------------------
 
