@@ -49,7 +49,8 @@ def local_client():
     from distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
-                      dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
+                      dashboard_address="127.0.0.1:0", worker_dashboard_address="127.0.0.1:0"
+                      ) as cluster, Client(cluster) as client:
         yield client
 
 
@@ -247,12 +248,17 @@ def test_the_local_cluster_listens_on_this_machine_only() -> None:
 
     from openmocap.batch import local_cluster
 
+    me = psutil.Process()
+
+    def listening(processes) -> set:
+        return {(c.laddr.ip, c.laddr.port) for p in processes
+                for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
+
+    before = listening([me])  # other tests' servers in this process
     with local_cluster(1) as cluster:
         assert cluster.dashboard_link.startswith("http://127.0.0.1:")
-        me = psutil.Process()
-        listening = [c.laddr.ip for p in [me, *me.children(recursive=True)]
-                     for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
-    assert listening and set(listening) == {"127.0.0.1"}
+        new = listening([me, *me.children(recursive=True)]) - before
+    assert new and {ip for ip, _ in new} == {"127.0.0.1"}
 
 
 def test_batch_says_where_its_dashboard_is(takes: Path, tmp_path: Path, capsys) -> None:
