@@ -13,9 +13,19 @@ class InputError(Exception):
     """Bad input: ``str(err)`` is one line naming the file or value and the problem."""
 
     def __init__(self, where: str | PathLike[str], problem: str) -> None:
-        self.where = str(where)
-        self.problem = problem
-        super().__init__(f"{self.where}: {problem}")
+        # A name read from a file (a TOML key, a marker label) may hold a line break:
+        # escaped here, so that the message stays one line whatever it quotes.
+        self.where = _one_line(str(where))
+        self.problem = _one_line(problem)
+        super().__init__(f"{self.where}: {self.problem}")
+
+
+_LINE_BREAKS = str.maketrans({c: repr(c)[1:-1] for c in "\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029"})
+"""Every character ``str.splitlines`` breaks at -> its escape (``"\\n"``)."""
+
+
+def _one_line(text: str) -> str:
+    return text.translate(_LINE_BREAKS)
 
 
 class UnusableResult(Exception):
