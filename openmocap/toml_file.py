@@ -16,10 +16,14 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise InputError(path, f"{what} not found") from None
     except IsADirectoryError:
         raise InputError(path, f"{what} expected, found a folder") from None
+    except OSError as err:
+        raise InputError(path, f"cannot read {what}: {err.strerror or err}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise InputError(path, f"malformed TOML: {err}") from None
+    except RecursionError:
+        raise InputError(path, "malformed TOML: arrays or tables nested too deeply") from None
