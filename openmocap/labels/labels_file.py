@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ Labels = dict[str, dict[str, tuple[float, float]]]
 
 
 def read_labels(path: str | Path) -> Labels:
+    """Read a labels file: every POI a finite ``[x, y]`` pixel; a bad file is InputError."""
     path = Path(path)
     data = read_toml(path, "labels file")
     labels: Labels = {}
@@ -29,6 +31,7 @@ def read_labels(path: str | Path) -> Labels:
                 isinstance(xy, list)
                 and len(xy) == 2
                 and all(isinstance(v, int | float) and not isinstance(v, bool) for v in xy)
+                and all(math.isfinite(v) for v in xy)
             )
             if not ok:
                 raise InputError(path, f"[{camera}] {name} must be [x, y] in pixels, got {xy!r}")

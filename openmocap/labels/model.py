@@ -204,32 +204,51 @@ def load_model(path: str | Path) -> MarkerModel:
             isinstance(n, str) for n in names) or len(set(names)) != len(names):
         raise InputError(path, f"not a marker model (version {VERSION}, markers = [names...])")
     model = MarkerModel(names)
-    for name, xyz in (data.get("pose_mm") or {}).items():
+    pose = data.get("pose_mm", {})
+    pairs = data.get("pair", [])
+    if not isinstance(pose, dict) or not isinstance(pairs, list):
+        raise InputError(path, "pose_mm must be a table and pair an array of tables [[pair]]")
+    for name, xyz in pose.items():
         if name not in model.index or not _numbers(xyz, 3):
             raise InputError(path, f"pose_mm.{name} must be [x, y, z] of a model marker")
         model.pose[model.index[name]] = xyz
     model._pose_count = int(np.isfinite(model.pose).all(axis=1).sum())
-    for p in data.get("pair") or []:
-        try:
-            i, j = model.index[p["a"]], model.index[p["b"]]
-            n, mean, std = int(p["n"]), float(p["mean_mm"]), float(p["std_mm"])
-            low, high = float(p["min_mm"]), float(p["max_mm"])
-        except (KeyError, TypeError, ValueError):
-            raise InputError(path, f"pair {p!r} needs a, b (model markers), n, mean_mm, "
-                             "std_mm, min_mm, max_mm") from None
-        values = np.array([mean, std, low, high])
-        if i == j or n < 1 or not np.isfinite(values).all() or std < 0 or low > high:
+    for p in pairs:
+        keys = ("a", "b", "n", "mean_mm", "std_mm", "min_mm", "max_mm")
+        ok = isinstance(p, dict) and all(k in p for k in keys)
+        ok = ok and all(isinstance(p[k], str) and p[k] in model.index for k in "ab")
+        ok = ok and isinstance(p["n"], int) and _numbers([p[k] for k in keys[3:]], 4, False)
+        if not ok:
+            raise InputError(path, f"pair {p!r} needs a, b (model markers), n (frames), "
+                             "mean_mm, std_mm, min_mm, max_mm (numbers)")
+        i, j = model.index[p["a"]], model.index[p["b"]]
+        n = p["n"]
+        mean, std, low, high = (float(p[k]) for k in keys[3:])
+        sum2 = n * (mean * mean + (std * std if n > 1 else 0.0))
+        finite = np.isfinite([mean, std, low, high, sum2]).all()
+        if i == j or not 1 <= n < 2**62 or not finite or std < 0 or not 0 <= low <= high:
             raise InputError(path, f"pair {p['a']}-{p['b']}: impossible statistics")
         for u, v in ((i, j), (j, i)):
             model.n[u, v] = n
             model.sum[u, v] = n * mean
             # std of one frame is the prior (see statistics): keep var = 0 then.
-            model.sum2[u, v] = n * (mean * mean + (std * std if n > 1 else 0.0))
+            model.sum2[u, v] = sum2
             model.low[u, v], model.high[u, v] = low, high
     return model
 
 
-def _numbers(value: object, count: int) -> bool:
+def _is_number(value: object) -> bool:
+    """A TOML int or float (not a bool) that a float can hold."""
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return False
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True
+
+
+def _numbers(value: object, count: int, finite: bool = True) -> bool:
     return (isinstance(value, list) and len(value) == count
-            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-            and all(np.isfinite(v) for v in value))
+            and all(_is_number(v) for v in value)
+            and (not finite or all(np.isfinite(float(v)) for v in value)))

@@ -110,8 +110,12 @@ def load_motion(path: str | Path, scale: float | None = None, up: str | None = N
         bvh = read_bvh(path)
         if bvh.n_frames == 0:
             raise InputError(path, "the motion has no frames")
-        motion = motion_from_bvh(bvh, scale=CMU_SCALE if scale is None else scale,
-                                 up=up or "y")
+        with np.errstate(over="ignore", invalid="ignore"):  # checked below
+            motion = motion_from_bvh(bvh, scale=CMU_SCALE if scale is None else scale,
+                                     up=up or "y")
+        if not np.isfinite(motion.xyz).all():
+            raise InputError(path, "joint positions too large to compute (offsets or "
+                             "positions near the largest float)")
         return replace(motion, source=str(path))
     if suffix == ".c3d":
         from openmocap.motion.c3d import read_c3d
@@ -140,7 +144,10 @@ def _read_trc(path: Path) -> MarkerTable:
 
 
 def to_millimetres(table: MarkerTable, where: str | Path, scale: float | None) -> MarkerTable:
-    """The table in mm: multiplied by ``scale`` if given, else by its ``units``."""
+    """The table in mm: multiplied by ``scale`` if given, else by its ``units``.
+
+    A coordinate that is infinite (in the file, or once in mm) raises :class:`InputError`.
+    """
     if scale is None:
         unit = str(table.units).strip().lower()
         if unit not in UNIT_MM:
@@ -149,7 +156,13 @@ def to_millimetres(table: MarkerTable, where: str | Path, scale: float | None) -
                 "give a scale in mm per unit"
             )
         scale = UNIT_MM[unit]
-    return replace(table, xyz=np.asarray(table.xyz, dtype=np.float64) * scale, units="mm")
+    with np.errstate(over="ignore"):
+        xyz = np.asarray(table.xyz, dtype=np.float64) * scale
+    if np.isinf(xyz).any():
+        frame, marker = np.argwhere(np.isinf(xyz))[0][:2]
+        raise InputError(where, f"marker {table.names[marker]} in frame {frame} is infinite "
+                         "in mm (NaN is missing; inf is not a position)")
+    return replace(table, xyz=xyz, units="mm")
 
 
 def guess_up(xyz: np.ndarray) -> str:

@@ -212,6 +212,7 @@ def read_c3d_points(path: str | Path) -> C3DPoints:
     path = Path(path)
     try:
         with open(path, "rb") as handle, warnings.catch_warnings():
+            warnings.simplefilter("error")  # c3d warns of a truncated or damaged file
             warnings.filterwarnings("ignore", message="No analog data found")
             warnings.filterwarnings("ignore", message="No point data found")
             reader = c3d.Reader(handle)
@@ -224,13 +225,17 @@ def read_c3d_points(path: str | Path) -> C3DPoints:
             meaning = meaning_param.string_value.strip() if meaning_param else "cameras"
     except FileNotFoundError:
         raise InputError(path, "C3D file not found") from None
-    except (OSError, ValueError, AssertionError, KeyError, IndexError) as err:
-        raise InputError(path, f"cannot read C3D file: {err}") from None
-    points = np.array(frames, dtype=np.float64).reshape(len(frames), len(labels), 5)
+    except Exception as err:  # c3d raises struct.error, ValueError, ... on a damaged file
+        raise InputError(path, f"cannot read C3D file: {' '.join(str(err).split())}") from None
+    try:
+        points = np.array(frames, dtype=np.float64).reshape(len(frames), len(labels), 5)
+    except ValueError:
+        raise InputError(path, f"POINT:LABELS names {len(labels)} points, the frames hold "
+                         "another number") from None
     residual = points[..., 3]
-    invalid = residual < 0
+    invalid = ~(residual >= 0)
     xyz = np.where(invalid[..., None], np.nan, points[..., :3])
-    mask = np.where(invalid, 0, points[..., 4]).astype(np.uint8)
+    mask = np.where(invalid, 0, np.nan_to_num(points[..., 4])).clip(0, 255).astype(np.uint8)
     cameras = np.unpackbits(mask[..., None], axis=-1).sum(axis=-1).astype(np.int64)
     residual = np.where(invalid, -1.0, residual)
     return C3DPoints(MarkerTable(labels, xyz, rate, units or "mm"), residual, mask, cameras,

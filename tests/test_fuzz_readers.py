@@ -1,0 +1,286 @@
+"""Every file reader, fed damaged and random input (hypothesis).
+
+Each reader gets mutations of a valid file (bytes flipped, cut short, lines deleted,
+duplicated or swapped, tokens swapped, numbers replaced by nan, inf, huge, negative or
+words, TOML values of the wrong type) and random bytes. It must return a result or raise
+:class:`~openmocap.errors.InputError` whose message is one line naming the file: no other
+exception, no warning (the suite turns warnings into errors), no hang.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import re
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import tomli_w
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from openmocap.errors import InputError
+
+FUZZ = settings(max_examples=250, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("fuzz")
+
+
+def read_or_refuse(read: Callable[[Path], Any], path: Path, data: bytes) -> Any:
+    """``read(path)`` of ``data`` written to ``path``: its result, or None after an
+    InputError whose message is one line holding the path."""
+    path.write_bytes(data)
+    try:
+        return read(path)
+    except InputError as err:
+        message = str(err)
+        assert str(path) in message, message
+        assert len(message.splitlines()) == 1, message
+        return None
+
+
+# --- mutations ---------------------------------------------------------------------------
+
+ODD_NUMBERS = ["nan", "NaN", "inf", "-inf", "1e309", "-1e309", "1e300", "-1", "0", "-0.0",
+               "99999999999999999999", "4294967296", "x", "", "true", "1.5", "1e-320"]
+NUMBER = re.compile(rb"-?\d+(\.\d+)?([eE][-+]?\d+)?")
+
+
+@st.composite
+def mutated(draw: st.DrawFn, valid: bytes) -> bytes:
+    """``valid`` with one to three damages."""
+    data = valid
+    for _ in range(draw(st.integers(1, 3))):
+        kind = draw(st.sampled_from(["flip", "cut", "line", "token", "number"]))
+        if kind == "flip" and data:
+            at = draw(st.integers(0, len(data) - 1))
+            data = data[:at] + bytes([draw(st.integers(0, 255))]) + data[at + 1:]
+        elif kind == "cut":
+            data = data[:draw(st.integers(0, len(data)))]
+        elif kind == "line":
+            lines = data.split(b"\n")
+            i, j = (draw(st.integers(0, len(lines) - 1)) for _ in range(2))
+            how = draw(st.sampled_from(["delete", "duplicate", "swap"]))
+            if how == "delete":
+                del lines[i]
+            elif how == "duplicate":
+                lines.insert(j, lines[i])
+            else:
+                lines[i], lines[j] = lines[j], lines[i]
+            data = b"\n".join(lines)
+        elif kind == "token":
+            tokens = re.split(rb"(\s+)", data)
+            words = [k for k, t in enumerate(tokens) if t.strip()]
+            if len(words) >= 2:
+                i, j = (draw(st.sampled_from(words)) for _ in range(2))
+                tokens[i], tokens[j] = tokens[j], tokens[i]
+                data = b"".join(tokens)
+        else:
+            numbers = list(NUMBER.finditer(data))
+            if numbers:
+                m = draw(st.sampled_from(numbers))
+                odd = draw(st.sampled_from(ODD_NUMBERS)).encode()
+                data = data[:m.start()] + odd + data[m.end():]
+    return data
+
+
+TOML_VALUES = st.one_of(
+    st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e300, -1.0, 0, -1, 10**30,
+                     True, "", "x", [], [1], {}, {"a": 1}, [[1, 2], [3]], ["a", "b"],
+                     datetime.date(2026, 1, 1)]),
+    st.integers(), st.floats(), st.text(max_size=5),
+    st.lists(st.floats() | st.integers(), max_size=4),
+).map(copy.deepcopy)  # the sampled lists and tables are changed in place later
+
+
+@st.composite
+def toml_mutated(draw: st.DrawFn, valid: dict[str, Any]) -> bytes:
+    """``valid`` (a TOML document) with a value or a table replaced, added or removed."""
+    data = tomllib.loads(tomli_w.dumps(valid))  # a deep copy
+    for _ in range(draw(st.integers(1, 2))):
+        node: Any = data
+        while True:  # walk down to a table or an array of values
+            keys = list(node) if isinstance(node, dict) else list(range(len(node)))
+            if not keys:
+                break
+            key = draw(st.sampled_from(keys))
+            if isinstance(node[key], dict | list) and node[key] and draw(st.booleans()):
+                node = node[key]
+                continue
+            how = draw(st.sampled_from(["replace", "delete", "add"]))
+            if how == "replace":
+                node[key] = draw(TOML_VALUES)
+            elif how == "delete":
+                del node[key]
+            elif isinstance(node, dict):
+                node[draw(st.text(min_size=1, max_size=6))] = draw(TOML_VALUES)
+            break
+    return tomli_w.dumps(data).encode()
+
+
+def damaged(valid: bytes, document: dict[str, Any] | None = None) -> st.SearchStrategy[bytes]:
+    """Mutations of ``valid`` (and of ``document``, its TOML), and random bytes and text."""
+    choices = [mutated(valid), st.binary(max_size=300),
+               st.text(max_size=300).map(lambda t: t.encode("utf-8", "surrogatepass"))]
+    if document is not None:
+        choices.insert(1, toml_mutated(document))
+    return st.one_of(choices)
+
+
+# --- valid files, written by the project's own writers -----------------------------------
+
+def _calibration() -> dict[str, Any]:
+    from openmocap.calibration.camera import Calibration, CameraModel
+    from openmocap.calibration.io import calibration_to_dict
+
+    K = [[769.0, 0, 321.5], [0, 769.0, 238.2], [0, 0, 1]]
+    cameras = [CameraModel(f"cam{i}", (640, 480), K, [-0.08, 0.01, 0.001, -0.0005, 0.0],
+                           [0.1, -0.4 * i, 0.05], [100.0, -50.0, 3500.0]) for i in range(2)]
+    return calibration_to_dict(Calibration(cameras, "mm", {"error": 0.21}))
+
+
+LABELS = {"cam0": {"Head": [312.4, 88.1], "LeftWrist": [401.0, 250.2]},
+          "cam1": {"Head": [290.7, 95.0]}}
+
+
+def _table(names: int = 5, frames: int = 6):
+    from openmocap.types import MarkerTable
+
+    rng = np.random.default_rng(7)
+    xyz = rng.uniform(-400.0, 400.0, (frames, names, 3)) + [0.0, 0.0, 900.0]
+    xyz[:, :, 2] += np.linspace(0, 800, names)  # taller than wide: Z is up
+    xyz[2, 1] = np.nan
+    return MarkerTable([f"M{k}" for k in range(names)], xyz, 100.0, "mm")
+
+
+def _model_document(folder: Path) -> dict[str, Any]:
+    from openmocap.labels.model import MarkerModel
+
+    table = _table()
+    model = MarkerModel(table.names)
+    model.learn(table.names, table.xyz)
+    model.save(folder / "valid_model.toml")
+    return tomllib.loads((folder / "valid_model.toml").read_text())
+
+
+def _bvh_text() -> bytes:
+    """The CMU fixture's skeleton and its first four frames."""
+    lines = (FIXTURES / "cmu" / "131_02_excerpt.bvh").read_bytes().splitlines()
+    motion = next(i for i, line in enumerate(lines) if line.strip() == b"MOTION")
+    head = lines[:motion + 1] + [b"Frames: 4"] + lines[motion + 2:motion + 3]
+    return b"\n".join(head + lines[motion + 3:motion + 7]) + b"\n"
+
+
+# --- the readers -------------------------------------------------------------------------
+
+@FUZZ
+@given(data=st.data())
+def test_load_calibration(folder: Path, data: st.DataObject) -> None:
+    from openmocap.calibration.io import load_calibration
+
+    document = _calibration()
+    blob = data.draw(damaged(tomli_w.dumps(document).encode(), document))
+    calibration = read_or_refuse(load_calibration, folder / "calibration.toml", blob)
+    if calibration is not None:
+        for camera in calibration.cameras:
+            assert np.isfinite(camera.K).all() and np.isfinite(camera.rvec).all()
+            assert np.isfinite(camera.tvec).all() and np.isfinite(camera.dist).all()
+            assert min(camera.size) > 0
+
+
+@FUZZ
+@given(data=st.data())
+def test_read_labels(folder: Path, data: st.DataObject) -> None:
+    from openmocap.labels.labels_file import read_labels
+
+    blob = data.draw(damaged(tomli_w.dumps(LABELS).encode(), LABELS))
+    labels = read_or_refuse(read_labels, folder / "labels.toml", blob)
+    if labels is not None:
+        assert all(np.isfinite(xy).all() for table in labels.values() for xy in table.values())
+
+
+@FUZZ
+@given(data=st.data())
+def test_load_model(folder: Path, data: st.DataObject) -> None:
+    from openmocap.labels.model import load_model
+
+    document = _model_document(folder)
+    blob = data.draw(damaged(tomli_w.dumps(document).encode(), document))
+    model = read_or_refuse(load_model, folder / "model.toml", blob)
+    if model is not None:
+        model.statistics()
+        model.rigid()
+
+
+@FUZZ
+@given(data=st.data())
+def test_read_settings(folder: Path, data: st.DataObject) -> None:
+    from openmocap.settings import Settings
+
+    document = Settings().to_dict()
+    blob = data.draw(damaged(tomli_w.dumps(document).encode(), document))
+    read_or_refuse(Settings.load, folder / "settings.toml", blob)
+
+
+@FUZZ
+@given(blob=st.binary(max_size=200) | st.text(max_size=200).map(str.encode))
+def test_read_toml(folder: Path, blob: bytes) -> None:
+    from openmocap.toml_file import read_toml
+
+    read_or_refuse(lambda p: read_toml(p, "settings file"), folder / "any.toml", blob)
+
+
+@FUZZ
+@given(data=st.data())
+def test_trc_as_motion_and_template(folder: Path, data: st.DataObject) -> None:
+    from openmocap.labels.template import load_template
+    from openmocap.motion.sources import load_motion
+    from openmocap.output.trc import read_trc, write_trc
+
+    write_trc(folder / "valid.trc", _table())
+    blob = data.draw(damaged((folder / "valid.trc").read_bytes()))
+    path = folder / "motion.trc"
+    table = read_or_refuse(read_trc, path, blob)
+    if table is not None:
+        assert np.isfinite(table.rate) and table.rate > 0
+    motion = read_or_refuse(load_motion, path, blob)
+    if motion is not None:
+        assert not np.isinf(motion.xyz).any()
+        read_or_refuse(load_template, path, blob)
+
+
+@FUZZ
+@given(data=st.data())
+def test_c3d_both_readers(folder: Path, data: st.DataObject) -> None:
+    from openmocap.motion.c3d import read_c3d
+    from openmocap.output.c3d import read_c3d_points, write_c3d
+
+    write_c3d(folder / "valid.c3d", _table(3, 4))
+    blob = data.draw(damaged((folder / "valid.c3d").read_bytes()))
+    read_or_refuse(read_c3d, folder / "motion.c3d", blob)
+    read_or_refuse(read_c3d_points, folder / "points.c3d", blob)
+
+
+@FUZZ
+@given(data=st.data())
+def test_read_bvh_and_its_motion(folder: Path, data: st.DataObject) -> None:
+    from openmocap.labels.bvh import read_bvh
+    from openmocap.motion.sources import load_motion
+
+    blob = data.draw(damaged(_bvh_text()))
+    path = folder / "motion.bvh"
+    bvh = read_or_refuse(read_bvh, path, blob)
+    if bvh is not None:
+        assert np.isfinite(bvh.motion).all() and bvh.rate > 0
+        motion = read_or_refuse(load_motion, path, blob)
+        if motion is not None:
+            assert not np.isinf(motion.xyz).any()
