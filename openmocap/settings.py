@@ -9,6 +9,7 @@ four or five metres away sees.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -188,11 +189,12 @@ class Settings:
 
     def update(self, data: dict[str, Any], where: str = "settings") -> None:
         """Overwrite fields from a nested dict, checking names and types."""
+        sections = [f.name for f in dataclasses.fields(self)]
         for section_name, values in data.items():
-            section = getattr(self, section_name, None)
-            if not dataclasses.is_dataclass(section) or not isinstance(values, dict):
-                known = ", ".join(f.name for f in dataclasses.fields(self))
+            if section_name not in sections or not isinstance(values, dict):
+                known = ", ".join(sections)
                 raise InputError(where, f"unknown section [{section_name}] (known: {known})")
+            section = getattr(self, section_name)
             types = {f.name: f.type for f in dataclasses.fields(section)}
             for key, value in values.items():
                 if key not in types:
@@ -204,7 +206,13 @@ class Settings:
                     ok = isinstance(value, type(current))
                 elif isinstance(current, float):
                     ok = isinstance(value, int | float) and not isinstance(value, bool)
-                    value = float(value) if ok else value
+                    try:
+                        value = float(value) if ok else value
+                    except OverflowError:  # an int beyond any float
+                        ok = False
+                    if ok and not math.isfinite(value):
+                        raise InputError(where, f"{section_name}.{key} must be finite, "
+                                         f"got {value}")
                 else:
                     ok = isinstance(value, type(current)) and not isinstance(value, bool)
                 if not ok:

@@ -95,6 +95,7 @@ def mutated(draw: st.DrawFn, valid: bytes) -> bytes:
 
 TOML_VALUES = st.one_of(
     st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e300, -1.0, 0, -1, 10**30,
+                     10**400,
                      True, "", "x", [], [1], {}, {"a": 1}, [[1, 2], [3]], ["a", "b"],
                      datetime.date(2026, 1, 1)]),
     st.integers(), st.floats(), st.text(max_size=5),
@@ -284,3 +285,45 @@ def test_read_bvh_and_its_motion(folder: Path, data: st.DataObject) -> None:
         motion = read_or_refuse(load_motion, path, blob)
         if motion is not None:
             assert not np.isinf(motion.xyz).any()
+
+
+# --- what the fuzzing found, kept as plain cases ---------------------------------------------
+
+BVH_HEAD = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n"
+FOUND = {
+    "settings.toml": [
+        f"[tracks]\ngate_mm = {10**400}\n",  # OverflowError in float()
+        "[__class__]\ndetection = 1\n",  # AttributeError: the class is a dataclass too
+        "[tracks]\ngate_mm = inf\n",  # accepted
+        "[tracking]\nalpha = nan\n",
+    ],
+    "calibration.toml": ["a = " + "[" * 3000 + "\n"],  # RecursionError in tomllib
+    "motion.bvh": [
+        BVH_HEAD + "}\nMOTION\nFrames: \u00b2\nFrame Time: 0.01\n0\n",  # int("²")
+        "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS \u00b3 Xrotation\n}\nMOTION\n",
+        BVH_HEAD + "}\nMOTION\nFrames: 1\nFrame Time: 5e-324\n0\n",  # rate: round(inf)
+        BVH_HEAD + "JOINT b\n{\nOFFSET 0 0 0\nCHANNELS 0\n" * 3000,  # RecursionError
+        BVH_HEAD.replace("Xrotation", "Xposition")
+        + "}\nMOTION\nFrames: 1\nFrame Time: 0.01\n1e308\n",  # overflow in mm
+    ],
+    "motion.trc": [  # the rate from the Time column: 1 / 1e-320, inf - inf
+        "PathFileType\t4\t(X/Y/Z)\tx\nDataRate\nx\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n"
+        f"1\t0\t1\t2\t3\n2\t{t}\t1\t2\t3\n3\t1\t1\t2\t3\n" for t in ("1e-320", "inf")
+    ] + ["PathFileType\t4\t(X/Y/Z)\tx\nDataRate\tUnits\n100\tm\nFrame#\tTime\tA\tB\n"
+         "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n1\t0\t1\t2\t3\t1e306\t0\t1\n"],  # inf in mm
+}
+
+
+def _reader(name: str) -> Callable[[Path], Any]:
+    from openmocap.calibration.io import load_calibration
+    from openmocap.motion.sources import load_motion
+    from openmocap.settings import Settings
+
+    return {"settings.toml": Settings.load, "calibration.toml": load_calibration}.get(
+        name, load_motion)
+
+
+@pytest.mark.parametrize(("name", "text"), [(n, t) for n, ts in FOUND.items() for t in ts])
+def test_what_the_fuzzing_found_is_refused(tmp_path: Path, name: str, text: str) -> None:
+    path = tmp_path / name
+    assert read_or_refuse(_reader(name), path, text.encode()) is None

@@ -142,7 +142,13 @@ def _parse_hierarchy(tokens: _Tokens) -> list[Joint]:
     return joints
 
 
-def _parse_joint(tokens: _Tokens, joints: list[Joint], parent: int) -> None:
+MAX_DEPTH = 200
+"""Joints nested deeper than this are refused (a human skeleton is about 10 deep)."""
+
+
+def _parse_joint(tokens: _Tokens, joints: list[Joint], parent: int, depth: int = 0) -> None:
+    if depth > MAX_DEPTH:
+        raise tokens.error(f"joints nested deeper than {MAX_DEPTH}")
     name = tokens.next("a joint name")
     if name in "{}":
         tokens.pos -= 1
@@ -152,7 +158,7 @@ def _parse_joint(tokens: _Tokens, joints: list[Joint], parent: int) -> None:
     offset = [tokens.number("an OFFSET value") for _ in range(3)]
     tokens.expect("CHANNELS")
     count_word = tokens.next("the channel count")
-    if not count_word.isdigit():
+    if not (count_word.isascii() and count_word.isdigit()):
         tokens.pos -= 1
         raise tokens.error(f"expected the channel count, found {count_word!r}")
     channels = []
@@ -179,7 +185,7 @@ def _parse_joint(tokens: _Tokens, joints: list[Joint], parent: int) -> None:
             return
         if upper == "JOINT":
             tokens.pos += 1
-            _parse_joint(tokens, joints, parent=index)
+            _parse_joint(tokens, joints, parent=index, depth=depth + 1)
         elif upper == "END":
             tokens.pos += 1
             tokens.expect("Site")
@@ -209,14 +215,14 @@ def _parse_motion(
         header[key] = (value.strip(), i + 1)
         i += 1
     (frames_text, frames_line), (time_text, time_line) = header["Frames"], header["Frame Time"]
-    if not frames_text.isdigit():
+    if not (frames_text.isascii() and frames_text.isdigit()):
         raise InputError(path, f"line {frames_line}: bad frame count {frames_text!r}")
     n_frames = int(frames_text)
     try:
         frame_time = float(time_text)
     except ValueError:
         frame_time = float("nan")
-    if not (np.isfinite(frame_time) and frame_time > 0):
+    if not (np.isfinite(frame_time) and frame_time > 0 and np.isfinite(1.0 / frame_time)):
         raise InputError(path, f"line {time_line}: bad frame time {time_text!r}")
     rows = [(number, line) for number, line in enumerate(lines[i:], start=i + 1) if line.strip()]
     if len(rows) != n_frames:

@@ -357,8 +357,14 @@ def _rate(path: Path, header: dict[str, str], times: list[float]) -> float:
             continue
         if rate > 0 and math.isfinite(rate):
             return rate
-    steps = np.diff(np.asarray(times, dtype=np.float64))
+    times_s = np.asarray(times, dtype=np.float64)
+    times_s[~np.isfinite(times_s)] = np.nan  # inf - inf would warn
+    steps = np.diff(times_s)
     steps = steps[np.isfinite(steps) & (steps > 0)]
     if len(steps) == 0:
         raise InputError(f"{path}:3", "no valid DataRate, and no Time column to infer it from")
-    return float(1.0 / np.median(steps))
+    rate = 1.0 / float(np.median(steps))
+    if not math.isfinite(rate):
+        raise InputError(f"{path}:3", "no valid DataRate, and the Time column's steps are too "
+                         "small to give one")
+    return rate
