@@ -265,3 +265,49 @@ def test_unplugged_mid_frame_keeps_the_frames_before_and_drops_the_half_frame() 
     assert camera.device.state == "gone"
     camera.close()  # closing a vanished device is quiet
     assert fake.disposed
+
+
+# Damaged and random streams: the parser never raises; every frame it returns is either
+# flagged corrupt (no runs) or holds runs inside the image that do not overlap.
+@st.composite
+def damaged_streams(draw: st.DrawFn) -> bytes:
+    stream = bytearray(b"".join(P.encode_frame(f) for f in draw(st.lists(frames(), max_size=3))))
+    for _ in range(draw(st.integers(0, 4))):
+        if stream and draw(st.booleans()):
+            stream[draw(st.integers(0, len(stream) - 1))] = draw(st.integers(0, 255))
+        else:
+            at = draw(st.integers(0, len(stream)))
+            stream[at:at] = draw(st.binary(max_size=8))
+    return bytes(stream)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(damaged_streams() | st.binary(max_size=400), st.data())
+def test_damaged_or_random_bytes_never_break_the_parser(stream: bytes,
+                                                        data: st.DataObject) -> None:
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=6)))
+    parser = P.StripeParser(size=(640, 480))
+    got = []
+    for start, end in zip([0, *cuts], [*cuts, len(stream)], strict=True):
+        got += parser.feed(stream[start:end])
+    assert parser.stats.frames == len(got)
+    assert parser.stats.corrupt_frames == sum(f.corrupt for f in got)
+    for frame in got:
+        runs = frame.runs
+        assert runs.dtype == np.int32 and runs.shape[1:] == (3,)
+        if frame.corrupt:
+            assert len(runs) == 0 and frame.problem
+        elif len(runs):
+            assert (runs[:, 2] > runs[:, 1]).all() and runs.min() >= 0
+            assert runs[:, 0].max() < 480 and runs[:, 2].max() <= 640
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.binary(max_size=40))
+def test_random_replies_parse_or_raise_value_error(reply: bytes) -> None:
+    for parse in (P.parse_info, P.parse_status):
+        try:
+            parse(reply)
+        except ValueError as err:
+            assert "not a" in str(err) and len(str(err).splitlines()) == 1
