@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 from openmocap.errors import InputError
 
-FUZZ = settings(max_examples=250, deadline=None, derandomize=True, database=None,
+FUZZ = settings(max_examples=300, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
@@ -275,6 +275,7 @@ def test_c3d_both_readers(folder: Path, data: st.DataObject) -> None:
 @given(data=st.data())
 def test_read_bvh_and_its_motion(folder: Path, data: st.DataObject) -> None:
     from openmocap.labels.bvh import read_bvh
+    from openmocap.labels.template import load_template
     from openmocap.motion.sources import load_motion
 
     blob = data.draw(damaged(_bvh_text()))
@@ -285,6 +286,7 @@ def test_read_bvh_and_its_motion(folder: Path, data: st.DataObject) -> None:
         motion = read_or_refuse(load_motion, path, blob)
         if motion is not None:
             assert not np.isinf(motion.xyz).any()
+        read_or_refuse(load_template, path, blob)
 
 
 # --- what the fuzzing found, kept as plain cases ---------------------------------------------
@@ -306,6 +308,10 @@ FOUND = {
         BVH_HEAD.replace("Xrotation", "Xposition")
         + "}\nMOTION\nFrames: 1\nFrame Time: 0.01\n1e308\n",  # overflow in mm
     ],
+    "template.bvh": [  # the rest pose overflows
+        BVH_HEAD + "JOINT b\n{\nOFFSET 1e308 0 0\nCHANNELS 0\nEnd Site\n{\nOFFSET 1e308 0 0\n"
+        "}\n}\n}\nMOTION\nFrames: 1\nFrame Time: 0.01\n0\n",
+    ],
     "motion.trc": [  # the rate from the Time column: 1 / 1e-320, inf - inf
         "PathFileType\t4\t(X/Y/Z)\tx\nDataRate\nx\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n"
         f"1\t0\t1\t2\t3\n2\t{t}\t1\t2\t3\n3\t1\t1\t2\t3\n" for t in ("1e-320", "inf")
@@ -316,14 +322,16 @@ FOUND = {
 
 def _reader(name: str) -> Callable[[Path], Any]:
     from openmocap.calibration.io import load_calibration
+    from openmocap.labels.template import load_template
     from openmocap.motion.sources import load_motion
     from openmocap.settings import Settings
 
-    return {"settings.toml": Settings.load, "calibration.toml": load_calibration}.get(
-        name, load_motion)
+    return {"settings.toml": Settings.load, "calibration.toml": load_calibration,
+            "template.bvh": load_template}.get(name, load_motion)
 
 
-@pytest.mark.parametrize(("name", "text"), [(n, t) for n, ts in FOUND.items() for t in ts])
+@pytest.mark.parametrize(("name", "text"), [(n, t) for n, ts in FOUND.items() for t in ts],
+                         ids=[f"{n}-{k}" for n, ts in FOUND.items() for k in range(len(ts))])
 def test_what_the_fuzzing_found_is_refused(tmp_path: Path, name: str, text: str) -> None:
     path = tmp_path / name
     assert read_or_refuse(_reader(name), path, text.encode()) is None

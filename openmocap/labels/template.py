@@ -100,11 +100,12 @@ def load_template(path: str | Path, frame: int | None = None) -> Template:
 
 def _rest_pose(path: Path) -> tuple[list[str], np.ndarray]:
     from openmocap.labels.bvh import BVH, read_bvh
-    from openmocap.motion.bvh_markers import CMU_SCALE, motion_from_bvh
+    from openmocap.motion.bvh_markers import CMU_SCALE
+    from openmocap.motion.sources import bvh_joint_markers
 
     bvh = read_bvh(path)
     rest = BVH(bvh.skeleton, bvh.frame_time, np.zeros((1, bvh.skeleton.n_channels)))
-    motion = motion_from_bvh(rest, scale=CMU_SCALE, up="y")
+    motion = bvh_joint_markers(path, rest, CMU_SCALE, "y")
     return list(motion.names), motion.xyz[0]
 
 

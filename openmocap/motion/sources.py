@@ -10,11 +10,15 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from openmocap.errors import InputError
 from openmocap.types import MarkerTable
+
+if TYPE_CHECKING:
+    from openmocap.labels.bvh import BVH
 
 UNIT_MM = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4}
 """Millimetres per unit, for the unit names C3D and TRC files use."""
@@ -105,17 +109,12 @@ def load_motion(path: str | Path, scale: float | None = None, up: str | None = N
         raise InputError(path, f"scale must be a positive number, got {scale}")
     if suffix == ".bvh":
         from openmocap.labels.bvh import read_bvh
-        from openmocap.motion.bvh_markers import CMU_SCALE, motion_from_bvh
+        from openmocap.motion.bvh_markers import CMU_SCALE
 
         bvh = read_bvh(path)
         if bvh.n_frames == 0:
             raise InputError(path, "the motion has no frames")
-        with np.errstate(over="ignore", invalid="ignore"):  # checked below
-            motion = motion_from_bvh(bvh, scale=CMU_SCALE if scale is None else scale,
-                                     up=up or "y")
-        if not np.isfinite(motion.xyz).all():
-            raise InputError(path, "joint positions too large to compute (offsets or "
-                             "positions near the largest float)")
+        motion = bvh_joint_markers(path, bvh, CMU_SCALE if scale is None else scale, up or "y")
         return replace(motion, source=str(path))
     if suffix == ".c3d":
         from openmocap.motion.c3d import read_c3d
@@ -132,6 +131,19 @@ def load_motion(path: str | Path, scale: float | None = None, up: str | None = N
     except ValueError as err:
         raise InputError(path, str(err)) from None
     return Motion(replace(table, xyz=xyz), None, str(path))
+
+
+def bvh_joint_markers(path: str | Path, bvh: BVH, scale: float, up: str) -> Motion:
+    """:func:`~openmocap.motion.bvh_markers.motion_from_bvh`, with joint positions that
+    overflow (offsets or positions near the largest float) an :class:`InputError`."""
+    from openmocap.motion.bvh_markers import motion_from_bvh
+
+    with np.errstate(over="ignore", invalid="ignore"):  # checked below
+        motion = motion_from_bvh(bvh, scale=scale, up=up)
+    if not np.isfinite(motion.xyz).all():
+        raise InputError(path, "joint positions too large to compute (offsets or positions "
+                         "near the largest float)")
+    return motion
 
 
 def _read_trc(path: Path) -> MarkerTable:
