@@ -330,6 +330,27 @@ def _reader(name: str) -> Callable[[Path], Any]:
             "template.bvh": load_template}.get(name, load_motion)
 
 
+@pytest.mark.parametrize("damage", ["cut inside the parameters", "labels' dimension count",
+                                    "frame count's type and dimensions"])
+def test_a_damaged_c3d_parameter_section_is_refused_before_ezc3d_hangs_or_crashes(
+        tmp_path: Path, damage: str) -> None:
+    """Each hung ezc3d 1.7 (the first two) or crashed it (a segmentation fault) before."""
+    from openmocap.motion.c3d import read_c3d
+    from openmocap.output.c3d import write_c3d
+
+    write_c3d(tmp_path / "valid.c3d", _table(3, 4))
+    data = bytearray((tmp_path / "valid.c3d").read_bytes())
+    labels = data.index(b"LABELS")  # name (6), offset (2), type (1), dimension count (1)
+    frames = data.index(b"FRAMES")
+    if damage == "cut inside the parameters":
+        data = data[:frames + 6]
+    elif damage == "labels' dimension count":
+        data[labels + 9] = 0x7F
+    else:
+        data[frames + 8:frames + 10] = b"\xff\xff"
+    assert read_or_refuse(read_c3d, tmp_path / "damaged.c3d", bytes(data)) is None
+
+
 @pytest.mark.parametrize(("name", "text"), [(n, t) for n, ts in FOUND.items() for t in ts],
                          ids=[f"{n}-{k}" for n, ts in FOUND.items() for k in range(len(ts))])
 def test_what_the_fuzzing_found_is_refused(tmp_path: Path, name: str, text: str) -> None:
