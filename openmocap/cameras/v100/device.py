@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ from openmocap.cameras.v100.transport import (
     UsbTransport,
 )
 from openmocap.errors import InputError
+from openmocap.toml_file import read_toml
 
 
 def _bytes(text: str | bytes | list[int]) -> bytes:
@@ -112,13 +112,7 @@ class V100Config:
     @classmethod
     def load(cls, path: str | Path) -> V100Config:
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(path, "V100 config file not found") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-            raise InputError(path, f"malformed TOML: {err}") from None
-        return cls.from_dict(data, str(path))
+        return cls.from_dict(read_toml(path, "V100 config file"), str(path))
 
 
 def _protocol_from_dict(data: dict[str, Any], where: str) -> ProtocolConfig:
