@@ -232,6 +232,24 @@ def test_read_settings(folder: Path, data: st.DataObject) -> None:
     read_or_refuse(Settings.load, folder / "settings.toml", blob)
 
 
+V100_TOML = {"product_ids": [0x0125], "in_endpoint": 0x86, "rate": 120.0, "size": [640, 480],
+             "ir_leds": True, "start_commands": ["14 00", [18]],
+             "protocol": {"message_type": 0x1C, "threshold_range": [40, 250],
+                          "filler_bytes": "ff bd", "hstop_inclusive": True}}
+
+
+@FUZZ
+@given(data=st.data())
+def test_v100_config(folder: Path, data: st.DataObject) -> None:
+    from openmocap.cameras.v100 import protocol as P
+    from openmocap.cameras.v100.device import V100Config
+
+    blob = data.draw(damaged(tomli_w.dumps(V100_TOML).encode(), V100_TOML))
+    config = read_or_refuse(V100Config.load, folder / "v100.toml", blob)
+    if config is not None:  # what it reads can drive the parser
+        P.StripeParser(config.protocol, config.size).feed(bytes(range(256)) * 2)
+
+
 @FUZZ
 @given(blob=st.binary(max_size=200) | st.text(max_size=200).map(str.encode))
 def test_read_toml(folder: Path, blob: bytes) -> None:
@@ -300,6 +318,12 @@ FOUND = {
         "[tracking]\nalpha = nan\n",
     ],
     "calibration.toml": ["a = " + "[" * 3000 + "\n"],  # RecursionError in tomllib
+    "v100.toml": [
+        "product_ids = [inf]\n",  # OverflowError in int()
+        "rate = -1\n", "read_size = 'big'\n",  # accepted
+        "[protocol]\npacket_size = -64\n",  # accepted: the parser then never ends
+        "[protocol]\nmax_message = 'x'\n",  # accepted: TypeError when parsing
+    ],
     "motion.bvh": [
         BVH_HEAD + "}\nMOTION\nFrames: \u00b2\nFrame Time: 0.01\n0\n",  # int("²")
         "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS \u00b3 Xrotation\n}\nMOTION\n",
@@ -322,12 +346,13 @@ FOUND = {
 
 def _reader(name: str) -> Callable[[Path], Any]:
     from openmocap.calibration.io import load_calibration
+    from openmocap.cameras.v100.device import V100Config
     from openmocap.labels.template import load_template
     from openmocap.motion.sources import load_motion
     from openmocap.settings import Settings
 
     return {"settings.toml": Settings.load, "calibration.toml": load_calibration,
-            "template.bvh": load_template}.get(name, load_motion)
+            "template.bvh": load_template, "v100.toml": V100Config.load}.get(name, load_motion)
 
 
 @pytest.mark.parametrize("damage", ["cut inside the parameters", "labels' dimension count",

@@ -101,10 +101,19 @@ class V100Config:
                 elif key.endswith("_commands"):
                     value = tuple(_bytes(v) for v in value)
                 elif key in ("size", "product_ids") and value is not None:
-                    value = tuple(int(v) for v in value)
+                    value = tuple(_count(v, key) for v in value)
+                    if key == "size" and (len(value) != 2 or 0 in value):
+                        raise ValueError("size must be [width, height], positive pixels")
                 elif key == "rate":
                     value = float(value)
-            except (TypeError, ValueError) as err:
+                    if not 0 < value < float("inf"):
+                        raise ValueError("rate must be a positive number of frames per second")
+                elif isinstance(getattr(config, key), bool):
+                    if not isinstance(value, bool):
+                        raise ValueError(f"{key} must be true or false")
+                else:  # the other fields are counts, byte values, milliseconds
+                    value = _count(value, key)
+            except (TypeError, ValueError, OverflowError) as err:
                 raise InputError(where, f"bad value for {key}: {err}") from None
             setattr(config, key, value)
         return config
@@ -122,11 +131,33 @@ def _protocol_from_dict(data: dict[str, Any], where: str) -> ProtocolConfig:
     unknown = [k for k in data if k not in known]
     if unknown:
         raise InputError(where, f"unknown protocol setting {unknown[0]!r}")
-    values = {k: tuple(v) if isinstance(v, list) and k != "filler_bytes" else v
-              for k, v in data.items()}
-    if "filler_bytes" in values:
-        values["filler_bytes"] = _bytes(values["filler_bytes"])
-    return ProtocolConfig(**values)
+    default = ProtocolConfig()
+    values: dict[str, Any] = {}
+    for key, value in data.items():
+        current = getattr(default, key)
+        if key == "filler_bytes":
+            values[key] = _bytes(value)
+        elif isinstance(current, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"protocol.{key} must be true or false")
+            values[key] = value
+        elif isinstance(current, tuple):
+            if not isinstance(value, list) or len(value) != len(current):
+                raise ValueError(f"protocol.{key} must be a list of {len(current)} numbers")
+            values[key] = tuple(_count(v, f"protocol.{key}") for v in value)
+        else:
+            values[key] = _count(value, f"protocol.{key}")
+    config = ProtocolConfig(**values)
+    if not (6 <= config.max_message <= 0xFF and config.packet_size >= 1):
+        raise ValueError("protocol.max_message must be 6-255 bytes, packet_size at least 1")
+    return config
+
+
+def _count(value: Any, what: str) -> int:
+    """A whole number >= 0 from TOML (not a bool, a float or a string)."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{what} must be a whole number >= 0, got {value!r}")
+    return value
 
 
 class StreamStalled(TransportTimeout):
