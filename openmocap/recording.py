@@ -49,6 +49,8 @@ FORMATS = ("png", "ffv1")
 DEFAULT_BUFFER_BYTES = 1 << 30
 FRAME_NAME = "frame_{:06d}.png"
 SUMMARY_FILE = "capture.toml"
+LATENCY_MAX_S = 10.0
+"""Longest latency :class:`LatencyStats` tells apart, s."""
 
 EventCallback = Callable[[str], None]
 
@@ -439,18 +441,67 @@ class FeedCamera(Camera):
         return Frame(self.name, group.index, group.index / self.rate, image)
 
 
+class LatencyStats:
+    """A histogram of latencies, 0.1 ms bins up to ``LATENCY_MAX_S`` (the last bin holds
+    anything longer), and the longest one: constant memory, one add per frame."""
+
+    BIN_S = 1e-4
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(int(round(LATENCY_MAX_S / self.BIN_S)) + 1, np.int64)
+        self.max = 0.0
+        self._lock = threading.Lock()
+
+    def add(self, seconds: float) -> None:
+        if not seconds >= 0:  # NaN: no arrival time
+            return
+        k = min(int(seconds / self.BIN_S), len(self.counts) - 1)
+        with self._lock:
+            self.counts[k] += 1
+            if seconds > self.max:
+                self.max = seconds
+
+    def take(self) -> tuple[np.ndarray, float]:
+        """The counts and the longest latency since the last :meth:`take` (s); resets them."""
+        with self._lock:
+            counts, longest = self.counts.copy(), self.max
+            self.counts[:] = 0
+            self.max = 0.0
+        return counts, longest
+
+    @classmethod
+    def quantile(cls, counts: np.ndarray, q: float) -> float:
+        """The ``q`` quantile (0-1) of the latencies ``counts`` holds, s (a bin's upper edge;
+        NaN if empty)."""
+        total = int(counts.sum())
+        if not total:
+            return math.nan
+        k = int(np.searchsorted(np.cumsum(counts), max(1, math.ceil(q * total))))
+        return (k + 1) * cls.BIN_S
+
+
 class LiveFeed:
     """Hands each group to the live pipeline's cameras; if the pipeline falls more than
-    ``max_backlog`` groups behind, groups are skipped for it (never for the recording)."""
+    ``max_backlog`` groups behind, groups are skipped for it (never for the recording).
 
-    def __init__(self, cameras: Sequence[Camera], rate: float, max_backlog: int = 200) -> None:
+    :attr:`latency` collects, for each frame the pipeline finished, the time from its
+    group's earliest frame reaching the sync (``Group.arrival``, on ``clock``) to its
+    markers written (:class:`AlignedWriter`)."""
+
+    def __init__(self, cameras: Sequence[Camera], rate: float, max_backlog: int = 200,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.cond = threading.Condition()
         self.ended = False
         self.max_backlog = max_backlog
         self.offered = 0
         self.skipped = 0
-        self.delivered: deque[int] = deque()
-        """Indices of the groups handed to the pipeline, in order, until its writers take them."""
+        self.clock = clock
+        self.latency = LatencyStats()
+        self.total_latency = LatencyStats()
+        """The whole capture's (:attr:`latency` is reset by whoever watches it)."""
+        self.delivered: deque[tuple[int, float]] = deque()
+        """(index, arrival) of the groups handed to the pipeline, in order, until its writers
+        take them."""
         self.cameras = [FeedCamera(self, c.name, c.size, rate) for c in cameras]
 
     def offer(self, group: Group) -> bool:
@@ -459,7 +510,7 @@ class LiveFeed:
             if max(len(c.queue) for c in self.cameras) >= self.max_backlog:
                 self.skipped += 1
                 return False
-            self.delivered.append(group.index)
+            self.delivered.append((group.index, group.arrival))
             for camera in self.cameras:
                 camera.queue.append(group)
             self.cond.notify_all()
@@ -471,10 +522,16 @@ class LiveFeed:
             self.offered = group.index + 1
             self.skipped += 1
 
-    def next_index(self) -> int:
-        """The take frame index of the next group the pipeline finishes."""
+    def next_group(self) -> tuple[int, float]:
+        """The take frame index of the next group the pipeline finishes, and its arrival."""
         with self.cond:
             return self.delivered.popleft()
+
+    def written(self, arrival: float) -> None:
+        """A group that arrived at ``arrival`` (``clock``) has its markers written."""
+        seconds = self.clock() - arrival
+        self.latency.add(seconds)
+        self.total_latency.add(seconds)
 
     def end(self) -> None:
         with self.cond:
@@ -501,9 +558,11 @@ class AlignedWriter(MarkerWriter):
             self.frames += 1
 
     def write(self, markers: Markers3D) -> None:
-        self._pad(self.feed.next_index())
+        index, arrival = self.feed.next_group()
+        self._pad(index)
         self.inner.write(markers)
         self.frames += 1
+        self.feed.written(arrival)
 
     def close(self) -> None:
         self._pad(self.feed.offered)
@@ -528,6 +587,9 @@ class CaptureReport:
     """How far, at most, the groups fell behind real time since the first one, s (a
     source slower than its rate shows here)."""
     stopped_by: str = "end"
+    live_latency_ms: tuple[float, float, float] | None = None
+    """Live pipeline: p50, p99 and max of the time from a frame's arrival to its markers
+    written, ms (see :class:`LiveFeed`)."""
 
     @property
     def lost(self) -> dict[str, str]:
@@ -559,7 +621,10 @@ class CaptureReport:
                        f"{self.live_offered} frames"
                        + (f" (skipped {self.live_skipped} it could not keep up with: blank "
                           "rows in the live TRC; 'openmocap process' redoes them all)"
-                          if self.live_skipped else ""))
+                          if self.live_skipped else "")
+                       + ("" if self.live_latency_ms is None else
+                          ", latency p50 {:.0f} ms, p99 {:.0f} ms, max {:.0f} ms".format(
+                              *self.live_latency_ms)))
         if rec is not None and rec.failed:
             out.append(f"recording FAILED: {rec.failed}")
         return out
@@ -598,6 +663,10 @@ class CaptureReport:
         if self.live_offered:
             data["live"] = {"frames": self.live_offered - self.live_skipped,
                             "skipped": self.live_skipped}
+            if self.live_latency_ms is not None:
+                data["live"].update(zip(("latency_p50_ms", "latency_p99_ms", "latency_max_ms"),
+                                        (round(v, 1) for v in self.live_latency_ms),
+                                        strict=True))
         data["events"] = list(self.events)
         return data
 
@@ -645,7 +714,8 @@ class LiveCapture:
         self.sync = FrameSync([c.name for c in self.cameras], rate, mode=mode,
                               max_wait=max_wait, max_groups=self.limit,
                               max_ahead=max(int(self.rate), 10))
-        self.feed = LiveFeed(self.cameras, rate, live_backlog) if live else None
+        self.feed = LiveFeed(self.cameras, rate, live_backlog, self.sync.clock) \
+            if live else None
         self.live_max_lag = live_max_lag
         self.events: list[str] = []
         self.groups = 0
@@ -762,11 +832,17 @@ class LiveCapture:
             reader.join()
         self._dispatcher.join()
         recording = None if self.recorder is None else self.recorder.close()
+        latency = None
+        if self.feed is not None:
+            counts, longest = self.feed.total_latency.take()
+            if counts.any():
+                latency = (LatencyStats.quantile(counts, 0.5) * 1e3,
+                           LatencyStats.quantile(counts, 0.99) * 1e3, longest * 1e3)
         return CaptureReport(recording, self.sync.report(), self.groups,
                              time.perf_counter() - self._start, list(self.events),
                              0 if self.feed is None else self.feed.offered,
                              0 if self.feed is None else self.feed.skipped,
-                             self.max_sync_lag, self.stopped_by)
+                             self.max_sync_lag, self.stopped_by, latency)
 
 
 def write_report(path: str | Path, report: CaptureReport) -> None:
@@ -781,6 +857,6 @@ def remove_take(path: Path) -> None:
 
 
 __all__ = [
-    "CameraRecord", "CaptureReport", "FeedCamera", "LiveCapture", "LiveFeed",
+    "CameraRecord", "CaptureReport", "FeedCamera", "LatencyStats", "LiveCapture", "LiveFeed",
     "RecordingSummary", "TakeRecorder", "check_output", "write_report",
 ]

@@ -42,12 +42,14 @@ MODES = ("time", "index")
 class Group:
     """One slot: ``frames[name]`` is that camera's frame, or None (dropped, or camera gone).
 
-    ``index`` counts slots from 0; ``time`` is seconds since slot 0.
+    ``index`` counts slots from 0; ``time`` is seconds since slot 0; ``arrival`` is when
+    its earliest frame reached :meth:`FrameSync.push` (the sync's clock, s; NaN if none).
     """
 
     index: int
     time: float
     frames: dict[str, Frame | None]
+    arrival: float = math.nan
 
 
 @dataclass
@@ -325,6 +327,7 @@ class FrameSync:
             else (slot, slot + 1)
         frames: dict[str, Frame | None] = {}
         matched = []
+        arrival = math.inf
         index = self.groups
         elapsed = (slot - self._origin) if self.mode == "time" \
             else (slot - self._origin) * self.period
@@ -335,7 +338,9 @@ class FrameSync:
                 stats.duplicates += 1
             candidates = []
             while track.pending and self._key(track.pending[0][0]) < high:
-                candidates.append(track.pending.popleft()[0])
+                frame, came = track.pending.popleft()
+                candidates.append(frame)
+                arrival = min(arrival, came)
             if not candidates:
                 frames[track.name] = None
                 if not track.ended or track.pending:
@@ -358,5 +363,5 @@ class FrameSync:
         else:
             self._slot = slot + 1
         self.groups += 1
-        return Group(index, elapsed, frames)
+        return Group(index, elapsed, frames, arrival if matched else math.nan)
 
