@@ -603,7 +603,7 @@ class CaptureReport:
         if rec is not None:
             out.append(f"take {rec.path}: {rec.n_frames} frames at {rec.rate:g} Hz "
                        f"({self.seconds:.1f} s), {rec.frames_written} written, "
-                       f"{rec.camera_drops} dropped by cameras, "
+                       f"{sum(c.drops for c in self.sync.cameras)} dropped by cameras, "
                        f"{rec.writer_drops} dropped by the writer")
             out.append(f"writer lag: max {rec.max_lag * 1e3:.0f} ms, mean "
                        f"{rec.mean_lag * 1e3:.1f} ms, queue max {rec.max_queued_frames} frames "
@@ -722,6 +722,7 @@ class LiveCapture:
         self.max_sync_lag = 0.0
         self.stopped_by = "end"
         self._stop = threading.Event()
+        self._running_at_stop: list[str] = []
         self._readers = [threading.Thread(target=self._read, args=(c,), daemon=True,
                                           name=f"grab-{c.name}") for c in self.cameras]
         self._dispatcher = threading.Thread(target=self._dispatch, daemon=True,
@@ -754,6 +755,7 @@ class LiveCapture:
         """End the capture after the frames already grabbed."""
         if not self._stop.is_set():
             self.stopped_by = why
+            self._running_at_stop = [t.name for t in self.sync.tracks.values() if not t.ended]
         self._stop.set()
         self.sync.release()
 
@@ -789,7 +791,7 @@ class LiveCapture:
             while True:
                 self.sync.wait(0.02)
                 if self._stop.is_set() and not any(r.is_alive() for r in self._readers):
-                    self._hand(self.sync.flush())
+                    self._hand(self._flush())
                     return
                 self._hand(self.sync.pop_ready())
                 if self.recorder is not None and self.recorder.failed:
@@ -806,6 +808,17 @@ class LiveCapture:
             if self.feed is not None:
                 self.feed.end()
 
+    def _flush(self) -> list[Group]:
+        """The groups left after a stop, up to the first in which a camera that was still
+        running has stopped (the cameras stop a frame or so apart: a group after that is
+        not part of the take, whose length is its shortest camera's)."""
+        running = self._running_at_stop
+        groups = self.sync.flush()
+        for k, group in enumerate(groups):
+            if any(name in group.gone for name in running):
+                return groups[:k]
+        return groups
+
     def _hand(self, groups: list[Group]) -> None:
         for group in groups:
             now = time.perf_counter()
@@ -813,7 +826,8 @@ class LiveCapture:
                 self._first = now - group.time
             if self.recorder is not None:
                 for name, frame in group.frames.items():
-                    self.recorder.submit(name, group.index, frame)
+                    if name not in group.gone:  # a camera that ended has no frames after
+                        self.recorder.submit(name, group.index, frame)
             if self.feed is not None:
                 behind = now - self._first - group.time
                 if behind > self.live_max_lag:  # the computer is short of time: the

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from openmocap.calibration.io import load_calibration, save_calibration
+from openmocap.cameras.base import Camera
 from openmocap.cameras.sync import Group
 from openmocap.cameras.v100 import transport
 from openmocap.cameras.v100.camera import paint_runs
@@ -23,7 +24,7 @@ from openmocap.cli import main
 from openmocap.labels.labels_file import read_labels, write_labels
 from openmocap.output.base import MarkerWriter
 from openmocap.output.trc import read_trc
-from openmocap.recording import AlignedWriter, LiveFeed, TakeRecorder
+from openmocap.recording import AlignedWriter, LiveCapture, LiveFeed, TakeRecorder
 from openmocap.take import open_take
 from openmocap.types import Frame, Markers3D
 
@@ -325,3 +326,71 @@ def test_the_live_feed_skips_when_behind_and_the_trc_stays_aligned() -> None:
     rows = writer.inner.rows
     assert len(rows) == 5 and writer.inner.closed
     assert [bool(np.isfinite(r).all()) for r in rows] == [True, True, False, False, True]
+
+
+class ListCamera(Camera):
+    """Frames of the given indices, then None (the source ended); ``pause`` s apart."""
+
+    def __init__(self, name: str, indices: list[int] | None, pause: float = 0.0) -> None:
+        self.name, self.size, self.rate = name, (8, 6), 100.0
+        self.indices = indices
+        self.pause = pause
+        self.next = 0
+
+    def grab(self) -> Frame | None:
+        time.sleep(self.pause)
+        if self.indices is None:  # endless
+            self.next += 1
+            return Frame(self.name, self.next - 1, (self.next - 1) / 100, image(self.next % 200))
+        if self.next >= len(self.indices):
+            return None
+        index = self.indices[self.next]
+        self.next += 1
+        return Frame(self.name, index, index / 100, image(index + 1))
+
+
+def camera_line_drops(lines: list[str]) -> dict[str, int]:
+    return {line.split(":")[0]: int(line.split(", ")[1].split()[0])
+            for line in lines if line.startswith("cam")}
+
+
+def top_line_drops(lines: list[str]) -> int:
+    return int(lines[0].split(" dropped by cameras")[0].rsplit(", ", 1)[1])
+
+
+def test_the_summary_counts_drops_once_whether_a_camera_ended_or_dropped(tmp_path: Path) -> None:
+    # cam1 drops its frame 5; cam0 ends after frame 9 while cam1 goes on to 12: cam0's
+    # missing frames 10-12 are the end of its recording, not drops (they were counted, and
+    # written black, as drops: the summary said 4 dropped by cameras, its lines 0 and 1).
+    cameras = [ListCamera("cam0", list(range(10))),
+               ListCamera("cam1", [k for k in range(13) if k != 5])]
+    recorder = TakeRecorder(tmp_path / "take", {c.name: c.size for c in cameras}, 100.0)
+    recorder.open()
+    capture = LiveCapture(cameras, recorder, 100.0, mode="index", max_wait=0.05)
+    capture.start()
+    assert capture.wait(30)
+    report = capture.finish()
+    lines = report.lines()
+    assert camera_line_drops(lines) == {"cam0": 0, "cam1": 1}
+    assert top_line_drops(lines) == 1
+    cams = report.to_dict()["cameras"]
+    assert [cams[n]["camera_drops"] for n in ("cam0", "cam1")] == [0, 1]
+    assert [cams[n]["dropped"] for n in ("cam0", "cam1")] == [0, 1]
+    assert pngs(tmp_path / "take" / "cam0") == 10 and pngs(tmp_path / "take" / "cam1") == 13
+    assert open_take(tmp_path / "take").n_frames == 10
+
+
+def test_cameras_stopped_a_frame_apart_leave_a_take_of_equal_folders(tmp_path: Path) -> None:
+    cameras = [ListCamera(f"cam{k}", None, 0.002 * (k + 1)) for k in range(4)]
+    recorder = TakeRecorder(tmp_path / "take", {c.name: c.size for c in cameras}, 100.0)
+    recorder.open()
+    capture = LiveCapture(cameras, recorder, 100.0, mode="index")
+    capture.start()
+    time.sleep(0.3)
+    capture.stop("Ctrl-C")
+    report = capture.finish()
+    lines = report.lines()
+    assert top_line_drops(lines) == sum(camera_line_drops(lines).values()) == 0
+    assert report.recording.camera_drops == 0
+    counts = {pngs(tmp_path / "take" / c.name) for c in cameras}
+    assert counts == {report.recording.n_frames} and report.recording.n_frames > 5

@@ -44,12 +44,15 @@ class Group:
 
     ``index`` counts slots from 0; ``time`` is seconds since slot 0; ``arrival`` is when
     its earliest frame reached :meth:`FrameSync.push` (the sync's clock, s; NaN if none).
+    ``gone`` names the cameras whose frame is None because they had ended or were lost (not
+    counted as drops; the others' None frames are drops).
     """
 
     index: int
     time: float
     frames: dict[str, Frame | None]
     arrival: float = math.nan
+    gone: frozenset[str] = frozenset()
 
 
 @dataclass
@@ -327,6 +330,7 @@ class FrameSync:
             else (slot, slot + 1)
         frames: dict[str, Frame | None] = {}
         matched = []
+        gone = []
         arrival = math.inf
         index = self.groups
         elapsed = (slot - self._origin) if self.mode == "time" \
@@ -345,6 +349,8 @@ class FrameSync:
                 frames[track.name] = None
                 if not track.ended or track.pending:
                     stats.drops += 1
+                else:
+                    gone.append(track.name)
                 continue
             if math.isnan(track.first_t):
                 track.first_t = candidates[0].timestamp
@@ -363,5 +369,5 @@ class FrameSync:
         else:
             self._slot = slot + 1
         self.groups += 1
-        return Group(index, elapsed, frames, arrival if matched else math.nan)
+        return Group(index, elapsed, frames, arrival if matched else math.nan, frozenset(gone))
 
