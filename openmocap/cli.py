@@ -25,26 +25,29 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    _quiet_opencv()
-    if args.command is None:
-        return _gui(args)
-    try:
-        return int(args.func(args) or EXIT_OK)
-    except InputError as err:
-        print(f"openmocap: error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except UnusableResult as err:
-        print(f"openmocap: warning: {err}", file=sys.stderr)
-        return EXIT_UNUSABLE
-    except OSError as err:
-        where = err.filename or "output"
-        print(f"openmocap: error: {where}: {err.strerror or err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("openmocap: interrupted", file=sys.stderr)
-        return 130
+    from openmocap.console import interrupts, say, settle
+
+    with interrupts():  # Ctrl-C from the start: exit status 130, one line
+        try:
+            args = build_parser().parse_args(argv)
+            _quiet_opencv()
+            if args.command is not None:
+                return int(args.func(args) or EXIT_OK)
+        except InputError as err:
+            say(f"openmocap: error: {err}")
+            return EXIT_BAD_INPUT
+        except UnusableResult as err:
+            say(f"openmocap: warning: {err}")
+            return EXIT_UNUSABLE
+        except OSError as err:
+            where = err.filename or "output"
+            say(f"openmocap: error: {where}: {err.strerror or err}")
+            return EXIT_BAD_INPUT
+        except KeyboardInterrupt:
+            say("openmocap: interrupted")
+            settle()
+            return 130
+    return _gui(args)
 
 
 def _quiet_opencv() -> None:

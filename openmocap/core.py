@@ -6,6 +6,7 @@ imports Qt.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -182,15 +183,18 @@ class Core:
         )
         start = time.perf_counter()
         threads = [*self.videos, self.capture]
-        for thread in threads:
-            thread.start()
-        try:
+        started: list[threading.Thread] = []
+        try:  # an interrupt while the threads start stops the ones started too
+            for thread in threads:
+                started.append(thread)
+                thread.start()
             for thread in threads:
                 while thread.is_alive():
                     thread.join(timeout=0.2)
         except BaseException:
             self.signals.abort.set()
-            for thread in threads:
+            for thread in started:  # none may run on at exit (a native one would abort)
+                thread._started.wait()  # start() may have been cut short  # noqa: SLF001
                 thread.join()
             for writer in writers:
                 writer.abort(keep_partial)
