@@ -12,8 +12,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from openmocap import console
 from openmocap.cameras.base import Camera
-from openmocap.errors import InputError
+from openmocap.errors import InputError, UnusableResult
 
 EXIT_OK, EXIT_FAILED = 0, 1
 SOURCES = "synthetic | v100 | opencv:N"
@@ -255,10 +256,19 @@ def run_capture(args: argparse.Namespace) -> int:
         write_report,
     )
 
-    def say(message: str) -> None:
-        if not args.quiet:
-            print(message, file=sys.stderr, flush=True)
+    bar: _Bar | None = None
 
+    def say(message: str) -> None:
+        """A line on stderr (above the progress bar while there is one)."""
+        if args.quiet:
+            return
+        if bar is not None and bar.active:
+            bar.write(message)
+        else:
+            console.say(message)
+
+    with contextlib.suppress(ValueError, AttributeError):  # a dead pipe raises, never kills
+        signal.signal(signal.SIGPIPE, signal.SIG_IGN)
     sources = _validate(args)
     settings = _settings(args)
     out: Path = args.output
@@ -272,17 +282,17 @@ def run_capture(args: argparse.Namespace) -> int:
     if not live and not args.no_live:
         say("capture: no calibration: recording only (give --calibration, and --labels, "
             "for a live TRC)")
+    if live and len(rig.cameras) < 2:
+        say(f"capture: warning: {len(rig.cameras)} camera cannot triangulate: no 3D markers "
+            "will be written (the frames are recorded)")
+        live = False
     created = not out.exists()
-    bar = None
     try:
         recorder = TakeRecorder(out, {c.name: tuple(c.size) for c in rig.cameras}, rate,
                                 fmt=args.format, png_compression=args.png_compression,
                                 buffer_bytes=int(args.buffer_mb * 2**20),
                                 threads=args.writer_threads)
         bar = _bar(args, rate)
-        if bar is not None:
-            def say(message: str) -> None:
-                bar.write(message, file=sys.stderr)
         capture = LiveCapture(rig.cameras, recorder, rate, mode=rig.mode,
                               duration=args.duration, max_frames=args.frames, live=live,
                               on_event=say,
@@ -295,6 +305,7 @@ def run_capture(args: argparse.Namespace) -> int:
             core = Core(capture.feeds, rig.calibration, rig.labels, settings,
                         str(args.calibration or "the synthetic rig"),
                         str(args.labels or "the synthetic rig"))
+            _warm_up(core, rig.cameras)
         recorder.open()
     except BaseException:
         rig.close()
@@ -303,25 +314,26 @@ def run_capture(args: argparse.Namespace) -> int:
         if created:
             remove_take(out)
         raise
-    if rig.calibration is not None:
-        save_calibration(rig.calibration, out / "calibration.toml")
-    if rig.labels:
-        if args.labels is not None:
-            shutil.copyfile(args.labels, out / "labels.toml")
-        else:
-            write_labels(out / "labels.toml", rig.labels)
     trc_path = args.trc or out.resolve().with_name(out.resolve().name + ".trc")
     live_error = None
-    if core is not None:
-        _warm_up(core, rig.cameras)
+    writer = None
+    # From here on Ctrl-C stops the capture, which finishes its files.
     with _interrupt_stops(capture.stop, say):
         try:
             capture.start()
+            if rig.calibration is not None:
+                save_calibration(rig.calibration, out / "calibration.toml")
+            if rig.labels:
+                if args.labels is not None:
+                    shutil.copyfile(args.labels, out / "labels.toml")
+                else:
+                    write_labels(out / "labels.toml", rig.labels)
             if core is not None:
                 from openmocap.output.trc import TRCWriter
 
                 writer = AlignedWriter(
-                    TRCWriter(trc_path, core.names, rate, rig.calibration.units), capture.feed)
+                    TRCWriter(trc_path, core.names, rate, rig.calibration.units), capture.feed,
+                    publish_empty=False)
                 try:
                     core.run([writer], keep_partial=True)
                 except Exception as err:  # the recording goes on without the live pipeline
@@ -337,13 +349,22 @@ def run_capture(args: argparse.Namespace) -> int:
             write_report(out / SUMMARY_FILE, report)
     for line in report.lines():
         say(line)
-    if core is not None and live_error is None:
+    if core is not None and live_error is None and writer is not None and writer.points:
         say(f"live TRC: {trc_path}")
     for name, why in report.lost.items():
         say(f"capture: camera {name} was lost mid-capture ({why}); its frames stop at "
             f"{next(r.written for r in report.recording.cameras if r.name == name)}")
     failed = report.recording is not None and report.recording.failed
-    return EXIT_FAILED if failed else EXIT_OK
+    if failed:
+        return EXIT_FAILED
+    if rig.calibration is not None and not args.no_live and live_error is None and (
+            writer is None or not writer.points):
+        cause = (f"{len(rig.cameras)} camera cannot triangulate" if len(rig.cameras) < 2
+                 else "no marker was seen by 2 cameras at once: check the cameras' view, "
+                      "the detection threshold and the calibration")
+        raise UnusableResult(f"no 3D marker was written ({cause}); the frames are "
+                             f"in {out}")
+    return EXIT_OK
 
 
 def _warm_up(core: Any, cameras: list[Camera]) -> None:
@@ -358,18 +379,50 @@ def _warm_up(core: Any, cameras: list[Camera]) -> None:
         detector.detect(image)
 
 
-def _bar(args: argparse.Namespace, rate: float):  # -> tqdm | None
+class _Bar:
+    """A tqdm progress bar on stderr whose output failing (the terminal or the pipe gone)
+    only ends the bar: the capture goes on and finishes its files."""
+
+    def __init__(self, total: int | None) -> None:
+        from tqdm import tqdm
+
+        self._bar: Any = tqdm(total=total, desc="capture", unit="frame", file=sys.stderr,
+                              leave=False, mininterval=0.5)
+
+    def _do(self, action: Any) -> None:
+        bar = self._bar
+        if bar is None:
+            return
+        try:
+            action(bar)
+        except (OSError, ValueError):  # BrokenPipeError, a closed file
+            self._bar = None
+            console.silence(sys.stderr)
+
+    @property
+    def active(self) -> bool:
+        return self._bar is not None
+
+    def update(self) -> None:
+        self._do(lambda bar: bar.update())
+
+    def write(self, message: str) -> None:
+        self._do(lambda bar: bar.write(message, file=sys.stderr))
+
+    def close(self) -> None:
+        self._do(lambda bar: bar.close())
+        self._bar = None
+
+
+def _bar(args: argparse.Namespace, rate: float) -> _Bar | None:
     if args.quiet:
         return None
-    from tqdm import tqdm
-
     total = None
     if args.frames is not None:
         total = args.frames
     elif args.duration is not None:
         total = int(round(args.duration * rate))
-    return tqdm(total=total, desc="capture", unit="frame", file=sys.stderr, leave=False,
-                mininterval=0.5)
+    return _Bar(total)
 
 
 # v100-probe -------------------------------------------------------------------------

@@ -541,13 +541,18 @@ class LiveFeed:
 
 class AlignedWriter(MarkerWriter):
     """Wraps the live pipeline's writer so that its frame ``i`` is the take's frame ``i``:
-    frames the pipeline skipped (:class:`LiveFeed`) are written as missing markers."""
+    frames the pipeline skipped (:class:`LiveFeed`) are written as missing markers.
 
-    def __init__(self, inner: MarkerWriter, feed: LiveFeed) -> None:
+    :attr:`points` counts the 3D points written; with ``publish_empty=False`` a file
+    without any is not published (:meth:`close` aborts the inner writer)."""
+
+    def __init__(self, inner: MarkerWriter, feed: LiveFeed, publish_empty: bool = True) -> None:
         super().__init__(inner.path, inner.names, inner.rate, inner.units)
         self.inner = inner
         self.feed = feed
+        self.publish_empty = publish_empty
         self.frames = 0
+        self.points = 0
 
     def _pad(self, until: int) -> None:
         while self.frames < until:
@@ -562,9 +567,13 @@ class AlignedWriter(MarkerWriter):
         self._pad(index)
         self.inner.write(markers)
         self.frames += 1
+        self.points += int(np.isfinite(markers.xyz).all(axis=1).sum())
         self.feed.written(arrival)
 
     def close(self) -> None:
+        if not self.points and not self.publish_empty:
+            self.inner.abort()
+            return
         self._pad(self.feed.offered)
         self.inner.close()
 
@@ -723,6 +732,7 @@ class LiveCapture:
         self.stopped_by = "end"
         self._stop = threading.Event()
         self._running_at_stop: list[str] = []
+        self._cut = False
         self._readers = [threading.Thread(target=self._read, args=(c,), daemon=True,
                                           name=f"grab-{c.name}") for c in self.cameras]
         self._dispatcher = threading.Thread(target=self._dispatch, daemon=True,
@@ -791,9 +801,9 @@ class LiveCapture:
             while True:
                 self.sync.wait(0.02)
                 if self._stop.is_set() and not any(r.is_alive() for r in self._readers):
-                    self._hand(self._flush())
+                    self._hand(self._trim(self.sync.flush()))
                     return
-                self._hand(self.sync.pop_ready())
+                self._hand(self._trim(self.sync.pop_ready()))
                 if self.recorder is not None and self.recorder.failed:
                     self.stop("recording failed")
                 if self.sync.full:
@@ -808,14 +818,15 @@ class LiveCapture:
             if self.feed is not None:
                 self.feed.end()
 
-    def _flush(self) -> list[Group]:
-        """The groups left after a stop, up to the first in which a camera that was still
-        running has stopped (the cameras stop a frame or so apart: a group after that is
-        not part of the take, whose length is its shortest camera's)."""
-        running = self._running_at_stop
-        groups = self.sync.flush()
+    def _trim(self, groups: list[Group]) -> list[Group]:
+        """After a stop, the groups up to the first in which a camera still running at the
+        stop has ended (the cameras stop a frame or so apart: a group after that is not
+        part of the take, whose length is its shortest camera's); none after it."""
+        if not self._stop.is_set():
+            return groups
         for k, group in enumerate(groups):
-            if any(name in group.gone for name in running):
+            if self._cut or any(name in group.gone for name in self._running_at_stop):
+                self._cut = True
                 return groups[:k]
         return groups
 
@@ -842,9 +853,9 @@ class LiveCapture:
     def finish(self) -> CaptureReport:
         """Stop, wait for every thread, close the recording; the capture's report."""
         self.stop()
-        for reader in self._readers:
-            reader.join()
-        self._dispatcher.join()
+        for thread in [*self._readers, self._dispatcher]:
+            if thread.ident is not None:  # started
+                thread.join()
         recording = None if self.recorder is None else self.recorder.close()
         latency = None
         if self.feed is not None:

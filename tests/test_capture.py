@@ -189,7 +189,7 @@ def test_v100_cameras_with_calibration_and_labels_give_a_live_trc(
 
 def test_ctrl_c_finishes_the_take_and_the_trc(tmp_path: Path) -> None:
     take = tmp_path / "interrupted"
-    process = subprocess.Popen(["openmocap", "capture", "--cameras", "1", "-o", str(take),
+    process = subprocess.Popen(["openmocap", "capture", "--cameras", "2", "-o", str(take),
                                 "--quiet"], stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
