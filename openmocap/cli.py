@@ -25,7 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from openmocap.console import interrupts, say, settle
+    from openmocap.console import exit_now, interrupts, say, settle
 
     with interrupts():  # Ctrl-C from the start: exit status 130, one line
         try:
@@ -46,6 +46,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except KeyboardInterrupt:
             say("openmocap: interrupted")
             settle()
+            if argv is None:  # the openmocap program itself: no native teardown after this
+                exit_now(130)
             return 130
     return _gui(args)
 

@@ -80,6 +80,17 @@ def settle(timeout: float = 2.0) -> None:
         thread.join(left)
 
 
+def exit_now(status: int) -> None:
+    """Flush the console and end the process with ``status`` at once, without the
+    interpreter's teardown (after an interrupt a native library's static destructors can
+    find a thread of theirs still running and abort: ``terminate called without an active
+    exception``, status 134). Only for the program itself, never under a caller."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(status)
+
+
 def say(message: str, stream: TextIO | None = None) -> None:
     """Print ``message`` (to stderr by default) and flush; a broken pipe, a closed or gone
     terminal (``OSError``, ``ValueError`` on a closed file) is ignored, and the stream is
@@ -99,4 +110,4 @@ def silence(stream: TextIO) -> None:
         os.close(devnull)
 
 
-__all__ = ["interrupts", "say", "settle", "silence"]
+__all__ = ["exit_now", "interrupts", "say", "settle", "silence"]

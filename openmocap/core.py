@@ -194,8 +194,9 @@ class Core:
         except BaseException:
             self.signals.abort.set()
             for thread in started:  # none may run on at exit (a native one would abort)
-                thread._started.wait()  # start() may have been cut short  # noqa: SLF001
-                thread.join()
+                thread._started.wait(1.0)  # start() may have been cut short  # noqa: SLF001
+                if thread.is_alive():
+                    thread.join()
             for writer in writers:
                 writer.abort(keep_partial)
             raise

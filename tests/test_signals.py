@@ -20,6 +20,8 @@ from openmocap.take import open_take
 
 RUNS = 50
 PARALLEL = 3
+DIAGNOSE = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+"""A child that aborts prints its threads' stacks."""
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,7 @@ def started(process: subprocess.Popen, timeout: float = 120.0) -> float:
 
 
 def clean(err: str) -> bool:
-    return "Traceback" not in err and "terminate called" not in err and "Abort" not in err
+    return not any(sign in err for sign in ("Traceback", "terminate called", "Fatal Python"))
 
 
 def test_ctrl_c_on_process_at_any_moment_exits_130_and_leaves_nothing(
@@ -54,14 +56,16 @@ def test_ctrl_c_on_process_at_any_moment_exits_130_and_leaves_nothing(
                                stderr=subprocess.PIPE, text=True)
     started(process)
     begin = time.monotonic()
-    assert process.wait(300) == 0, process.stderr.read()
+    _, err = process.communicate(timeout=300)
     run = time.monotonic() - begin  # from main() to the end
+    assert process.returncode == 0, err
     rng = random.Random(16)
 
     def interrupt(k: int) -> tuple[int, str, float, list[str]]:
         out = tmp_path / f"out{k}.trc"
         child = subprocess.Popen(["openmocap", "process", str(take), "-o", str(out),
-                                  "--quiet"], stderr=subprocess.PIPE, text=True)
+                                  "--quiet"], stderr=subprocess.PIPE, text=True,
+                                 env=DIAGNOSE)
         started(child)
         delay = rng.uniform(0.0, run)
         time.sleep(delay)
@@ -91,7 +95,7 @@ def test_ctrl_c_on_process_at_any_moment_exits_130_and_leaves_nothing(
 def run_capture(take: Path, delay_range: tuple[float, float], rng: random.Random,
                 **popen: object) -> tuple[subprocess.Popen, float]:
     child = subprocess.Popen(["openmocap", "capture", "--cameras", "2", "-o", str(take)],
-                             text=True, **popen)
+                             text=True, env=DIAGNOSE, **popen)
     started(child)
     delay = rng.uniform(*delay_range)
     time.sleep(delay)
