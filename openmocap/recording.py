@@ -472,12 +472,12 @@ class LatencyStats:
     @classmethod
     def quantile(cls, counts: np.ndarray, q: float) -> float:
         """The ``q`` quantile (0-1) of the latencies ``counts`` holds, s (a bin's upper edge;
-        NaN if empty)."""
+        inf past ``LATENCY_MAX_S``; NaN if empty)."""
         total = int(counts.sum())
         if not total:
             return math.nan
         k = int(np.searchsorted(np.cumsum(counts), max(1, math.ceil(q * total))))
-        return (k + 1) * cls.BIN_S
+        return math.inf if k >= len(counts) - 1 else (k + 1) * cls.BIN_S
 
 
 class LiveFeed:
