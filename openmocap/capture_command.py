@@ -107,7 +107,8 @@ def add_parser(subparsers: Any) -> None:
 
 
 def _validate(args: argparse.Namespace) -> list[str]:
-    from openmocap.recording import check_output
+    from openmocap.output.atomic import check_output
+    from openmocap.recording import check_take_folder
 
     sources = args.source or ["synthetic"]
     for source in sources:
@@ -138,7 +139,9 @@ def _validate(args: argparse.Namespace) -> list[str]:
                          "the synthetic rig uses its own (true) calibration and labels")
     if args.output is None:
         args.output = Path(time.strftime("take-%Y%m%d-%H%M%S"))
-    check_output(args.output)
+    check_take_folder(args.output)
+    out = Path(args.output).resolve()
+    check_output(args.trc or out.with_name(out.name + ".trc"))  # the live TRC, before any frame
     return sources
 
 

@@ -55,7 +55,7 @@ LATENCY_MAX_S = 10.0
 EventCallback = Callable[[str], None]
 
 
-def check_output(path: str | Path) -> Path:
+def check_take_folder(path: str | Path) -> Path:
     """The take folder to record into: it must not exist, or be an empty folder."""
     path = Path(path)
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
@@ -170,7 +170,7 @@ class TakeRecorder:
 
     Parameters
     ----------
-    path : the take folder; it must not exist or be empty (:func:`check_output`).
+    path : the take folder; it must not exist or be empty (:func:`check_take_folder`).
     cameras : ``{name: (width, height)}`` in take order.
     rate : frames per second (``take.toml``).
     fmt : ``"png"`` (a folder of 8-bit PNGs per camera) or ``"ffv1"`` (a
@@ -190,7 +190,7 @@ class TakeRecorder:
             raise InputError("--format", f"must be one of {', '.join(FORMATS)}, got {fmt!r}")
         if not cameras:
             raise ValueError("a take needs at least one camera")
-        self.path = check_output(path)
+        self.path = check_take_folder(path)
         self.rate = float(rate)
         self.fmt = fmt
         self.params = _png_params(png_compression)
@@ -883,5 +883,5 @@ def remove_take(path: Path) -> None:
 
 __all__ = [
     "CameraRecord", "CaptureReport", "FeedCamera", "LatencyStats", "LiveCapture", "LiveFeed",
-    "RecordingSummary", "TakeRecorder", "check_output", "write_report",
+    "RecordingSummary", "TakeRecorder", "check_take_folder", "write_report",
 ]
