@@ -25,14 +25,16 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from openmocap.console import exit_now, interrupts, say, settle
+    from openmocap.console import exit_now, finished, interrupts, say, settle
 
-    with interrupts():  # Ctrl-C from the start: exit status 130, one line
+    with interrupts(program=argv is None):  # Ctrl-C from the start: exit 130, one line
         try:
             args = build_parser().parse_args(argv)
             _quiet_opencv()
             if args.command is not None:
-                return int(args.func(args) or EXIT_OK)
+                status = int(args.func(args) or EXIT_OK)
+                finished()
+                return status
         except InputError as err:
             say(f"openmocap: error: {err}")
             return EXIT_BAD_INPUT
@@ -49,7 +51,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if argv is None:  # the openmocap program itself: no native teardown after this
                 exit_now(130)
             return 130
-    return _gui(args)
+    with interrupts():  # the window's own Ctrl-C, as before
+        return _gui(args)
 
 
 def _quiet_opencv() -> None:
@@ -225,6 +228,7 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _process(args: argparse.Namespace) -> int:
+    from openmocap.console import finished
     from openmocap.processing import process_take
 
     skeleton = _skeleton(args)
@@ -253,6 +257,7 @@ def _process(args: argparse.Namespace) -> int:
             unnamed=args.unnamed,
             force=args.force,
         )
+        finished()  # the file is in place: a Ctrl-C now would only misreport it
     finally:
         if progress is not None:
             progress.close()

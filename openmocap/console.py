@@ -42,7 +42,19 @@ def _held(frame: FrameType | None) -> bool:
     return False
 
 
+_finished = False
+
+
+def finished() -> None:
+    """The command's output is published: a Ctrl-C from now on changes nothing (it would
+    turn a complete run into exit status 130 beside its file)."""
+    global _finished
+    _finished = True
+
+
 def _on_sigint(signum: int, frame: FrameType | None) -> None:
+    if _finished:
+        return
     if _held(frame):
         timer = threading.Timer(RETRY_S, os.kill, (os.getpid(), signal.SIGINT))
         timer.daemon = True
@@ -52,9 +64,13 @@ def _on_sigint(signum: int, frame: FrameType | None) -> None:
 
 
 @contextlib.contextmanager
-def interrupts() -> Iterator[None]:
-    """Ctrl-C raises :class:`KeyboardInterrupt`, never inside an import (see the module);
-    the previous handler comes back at the end. Outside the main thread: nothing changes."""
+def interrupts(program: bool = False) -> Iterator[None]:
+    """Ctrl-C raises :class:`KeyboardInterrupt`, never inside an import (see the module), nor
+    once :func:`finished` is called; the previous handler comes back at the end -- for the
+    ``program`` itself (nothing of ours runs after it), Ctrl-C is ignored from then on.
+    Outside the main thread: nothing changes."""
+    global _finished
+    _finished = False
     try:
         previous = signal.signal(signal.SIGINT, _on_sigint)
     except ValueError:  # not the main thread
@@ -63,7 +79,7 @@ def interrupts() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, signal.SIG_IGN if program else previous)
 
 
 def settle(timeout: float = 2.0) -> None:
