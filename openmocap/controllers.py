@@ -20,6 +20,7 @@ frames instead of slowing the capture.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import deque
@@ -42,6 +43,27 @@ _END = None
 
 FrameCallback = Callable[[int, Markers3D, list[CameraView]], None]
 
+
+LIVE_SWITCH_S = 0.0005
+"""Python's thread switch interval (s) while live cameras run. A thread waiting for the
+interpreter lock waits behind a dozen camera, render and writer threads, each holding it
+up to this long: the default 5 ms made the 3D step of 8 cameras 4x slower, the capture
+fall behind real time and the live pipeline skip two frames in three
+(``benchmarks/soak.py``)."""
+
+
+def begin_live() -> float | None:
+    """Shorten the thread switch interval for a live run; the one to restore
+    (:func:`end_live`)."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, LIVE_SWITCH_S))
+    return previous
+
+
+def end_live(previous: float | None) -> None:
+    """Restore the switch interval :func:`begin_live` returned (None: nothing to do)."""
+    if previous is not None:
+        sys.setswitchinterval(previous)
 
 @dataclass
 class StageTimes:

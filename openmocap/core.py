@@ -19,6 +19,8 @@ from openmocap.controllers import (
     Signals,
     StageTimes,
     VideoController,
+    begin_live,
+    end_live,
 )
 from openmocap.errors import InputError
 from openmocap.labels.labels_file import Labels, label_names
@@ -183,6 +185,8 @@ class Core:
         )
         start = time.perf_counter()
         threads = [*self.videos, self.capture]
+        live = any(getattr(c, "live", True) for c in self.cameras)
+        switch = begin_live() if live else None
         started: list[threading.Thread] = []
         try:  # an interrupt while the threads start stops the ones started too
             for thread in threads:
@@ -200,6 +204,8 @@ class Core:
             for writer in writers:
                 writer.abort(keep_partial)
             raise
+        finally:
+            end_live(switch)
         errors = [t.error for t in threads if t.error is not None]
         if errors:
             for writer in writers:

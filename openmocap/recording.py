@@ -38,6 +38,7 @@ import tomli_w
 
 from openmocap.cameras.base import Camera
 from openmocap.cameras.sync import FrameSync, Group, SyncReport
+from openmocap.controllers import begin_live, end_live
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
 from openmocap.output.base import MarkerWriter
@@ -757,6 +758,7 @@ class LiveCapture:
 
     def start(self) -> None:
         self._start = time.perf_counter()
+        self._switch = begin_live()  # restored as the dispatcher ends
         for reader in self._readers:
             reader.start()
         self._dispatcher.start()
@@ -817,6 +819,7 @@ class LiveCapture:
         finally:
             if self.feed is not None:
                 self.feed.end()
+            end_live(self._switch)
 
     def _trim(self, groups: list[Group]) -> list[Group]:
         """After a stop, the groups up to the first in which a camera still running at the
