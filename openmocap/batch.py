@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from openmocap.console import is_terminal
 from openmocap.errors import InputError, UnusableResult
 from openmocap.output.atomic import check_output
 from openmocap.settings import Settings
@@ -397,7 +398,7 @@ def run_batch(
             if on_dashboard is not None and own_cluster.dashboard_link:
                 on_dashboard(own_cluster.dashboard_link)
     bar = None
-    if progress and _stderr_is_terminal():  # progress output goes to a terminal only
+    if progress and is_terminal(sys.stderr):  # progress output goes to a terminal only
         from tqdm import tqdm
 
         bar = tqdm(total=len(takes), desc="batch", unit="take", leave=False, file=sys.stderr,
@@ -421,14 +422,6 @@ def run_batch(
             client.close()
     return BatchResult([reports[i] for i in range(len(takes))], n_workers,
                        time.perf_counter() - began)
-
-
-def _stderr_is_terminal() -> bool:
-    """Whether stderr is a terminal (not a file, a pipe or closed)."""
-    try:
-        return sys.stderr.isatty()
-    except (AttributeError, ValueError):
-        return False
 
 
 def _check_options(options: BatchOptions, chunking: Chunking | None) -> None:

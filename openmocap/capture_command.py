@@ -418,7 +418,7 @@ class _Bar:
 
 
 def _bar(args: argparse.Namespace, rate: float) -> _Bar | None:
-    if args.quiet:
+    if args.quiet or not console.is_terminal(sys.stderr):  # bars on a terminal only
         return None
     total = None
     if args.frames is not None:

@@ -344,7 +344,9 @@ class _progress:
     def __init__(self, what: str, unit: str, total: int | None = None) -> None:
         from tqdm import tqdm
 
-        self.on_terminal = self.is_terminal(sys.stderr)
+        from openmocap.console import is_terminal
+
+        self.on_terminal = is_terminal(sys.stderr)
         self.bar = tqdm(total=total, desc=what, unit=unit, file=sys.stderr, leave=False,
                         disable=not self.on_terminal)
         self.n = 0
@@ -390,13 +392,6 @@ class _progress:
             self._note.cancel()
         self.bar.close()
 
-    @staticmethod
-    def is_terminal(stream: object) -> bool:
-        """Whether ``stream`` is a terminal (False for files, pipes and closed streams)."""
-        try:
-            return bool(stream.isatty())  # type: ignore[attr-defined]
-        except (AttributeError, ValueError, OSError):
-            return False
 
 
 if __name__ == "__main__":

@@ -107,6 +107,15 @@ def exit_now(status: int) -> None:
     os._exit(status)
 
 
+def is_terminal(stream: object) -> bool:
+    """Whether ``stream`` is a terminal (False for files, pipes and closed streams): progress
+    bars are drawn on a terminal only (SPEC section 5)."""
+    try:
+        return bool(stream.isatty())  # type: ignore[attr-defined]
+    except (AttributeError, ValueError, OSError):
+        return False
+
+
 def say(message: str, stream: TextIO | None = None) -> None:
     """Print ``message`` (to stderr by default) and flush; a broken pipe, a closed or gone
     terminal (``OSError``, ``ValueError`` on a closed file) is ignored, and the stream is

@@ -41,6 +41,14 @@ def test_no_bar_when_stderr_is_a_pipe(tmp_path):
     assert done.stderr.strip() == f"wrote {tmp_path / 'take'}"
 
 
+def test_capture_to_a_pipe_has_no_bar(tmp_path):
+    done = subprocess.run(_command("capture", "--cameras", "2", "--frames", "60", "-o",
+                                   tmp_path / "take"), capture_output=True, text=True,
+                          env=_env(), timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert not _has_bar(done.stderr), done.stderr[:300]
+
+
 def test_calibrate_de_log_has_no_bar(tmp_path):
     """A redirected ``calibrate --method de`` log: the report and the warning, no bar."""
     take = tmp_path / "take"
@@ -90,7 +98,7 @@ def test_a_bar_on_a_terminal(tmp_path):
 @pytest.fixture
 def fake_terminal(monkeypatch, capsys):
     """stderr (captured) taken for a terminal; the notice not yet shown in this run."""
-    monkeypatch.setattr(_progress, "is_terminal", staticmethod(lambda stream: True))
+    monkeypatch.setattr("openmocap.console.is_terminal", lambda stream: True)
     monkeypatch.setattr(_progress, "noted", False)
     return capsys
 
