@@ -196,3 +196,22 @@ def test_labels_name_tracks_and_columns_are_reserved() -> None:
     names = [tracks.columns[c] for c in frame.column.tolist()]
     assert tracks.columns[:2] == ["Head", "Wrist"]
     assert names == ["M001", "Wrist", "M002"]  # the others in order of appearance
+
+
+def test_live_columns_are_given_again_once_their_marker_is_given_up() -> None:
+    """Live (``recycle``), a reflection that comes and goes for an hour must not make a new
+    column each time (the live file grew a column a few frames, without bound); offline it
+    does, for the naming pass to join."""
+    settings = TracksSettings(forget_s=0.5)
+    made = {}
+    for recycle in (False, True):
+        tracks = Tracks3D(DT, settings)
+        tracks.recycle = recycle
+        for k in range(6):  # seen 0.2 s, gone 1 s: dead and forgotten, then somewhere new
+            for _ in range(20):
+                step(tracks, [[100.0 * k, 0, 1000]])
+            for _ in range(100):
+                step(tracks, np.empty((0, 3)))
+        made[recycle] = list(tracks.columns)
+    assert made[False] == [f"M{k:03d}" for k in range(1, 7)]
+    assert made[True] == ["M001"]

@@ -140,6 +140,7 @@ class TrackingReconstructor(Reconstructor):
         self.calibration_source = calibration_source
         self.parameters = parameters or TracksSettings()
         self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit, first_frame)
+        self.tracks.recycle = self.name_online  # live: the columns stay bounded
         self.tracks.reserve(list(names or []))
         self.clicks = dict(clicks or {})
         self.bind_px = bind_px

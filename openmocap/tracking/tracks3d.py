@@ -145,6 +145,12 @@ class Tracks3D:
         self._reserved: dict[str, int] = {}  # label -> column
         self._next_id = 0
         self._next_m = 1
+        self.recycle = False
+        """Live: a new unnamed track takes the column of an unnamed one given up on (dead,
+        and its lost record forgotten, ``forget_s``) rather than a new column, so that the
+        columns -- and a live file's width -- stay bounded however long a capture runs.
+        Offline every marker-track keeps a column of its own (the naming pass joins them)."""
+        self._spare: list[int] = []  # the columns _new_column made (M###), in order
         self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
@@ -191,11 +197,20 @@ class Tracks3D:
         return len(self.columns) - 1
 
     def _new_column(self) -> int:
+        if self.recycle and self._spare:
+            spare = np.asarray(self._spare)
+            free = spare[np.asarray(self._owner)[spare] < 0]
+            if len(free) and self.lost:
+                free = free[~np.isin(free, [lost.column for lost in self.lost])]
+            if len(free):
+                return int(free[0])
         while True:
             name = f"M{self._next_m:03d}"
             self._next_m += 1
             if name not in self._reserved:
-                return self._column_for(name)
+                column = self._column_for(name)
+                self._spare.append(column)
+                return column
 
     def label(self, track_ids: np.ndarray, names: list[str]) -> None:
         """Give tracks ``track_ids`` the labels ``names`` (their columns from now on).
