@@ -191,3 +191,32 @@ def test_live_naming_gives_a_returning_marker_its_label() -> None:
             break
     assert given == {len(names): "LeftKnee"}
     assert f < 150 + 20  # within 0.2 s
+
+
+@pytest.mark.parametrize("which", ["cmu walk", "opensim walking"])
+def test_live_naming_names_them_all_again_after_every_track_was_lost(which: str) -> None:
+    # Every marker lost at once (a live pipeline that skipped a second of frames): they all
+    # come back as new unnamed columns, with no named marker left to name them by. The
+    # marker set's distances alone name them again, and none wrongly.
+    names, xyz = _motion(which)
+    K, back = len(names), 600
+    xyz = np.concatenate([xyz, xyz[::-1]] * (1 + (back + 100) // (2 * len(xyz))))  # a bounce
+    namer = OnlineNamer(names)
+    columns = list(names) + [f"M{k + 1:03d}" for k in range(K)]
+    column_of = np.arange(K)  # where each marker is written
+    given: dict[int, str] = {}
+    for f in range(back + 100):
+        if f == back - 150:  # 1.5 s unseen, then each marker back in a new column
+            column_of = np.arange(K, 2 * K)
+        frame = np.full((2 * K, 3), np.nan)
+        if not back - 150 <= f < back:
+            frame[column_of] = xyz[f]
+        out, _ = namer.step(columns, frame)
+        for column, name in out.items():
+            assert column >= K and column - K not in given
+            given[column - K] = name
+            column_of[column - K] = names.index(name)  # the tracker takes the label's column
+    seen = int(np.isfinite(xyz[back:back + 100]).all(axis=2).any(axis=0).sum())
+    wrong = {names[m]: n for m, n in given.items() if n != names[m]}
+    assert not wrong
+    assert len(given) >= 0.9 * seen

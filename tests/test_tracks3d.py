@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from openmocap.motion.sources import default_motion
 from openmocap.reconstruction.correspondence import Points3D
 from openmocap.settings import TracksSettings
 from openmocap.tracking.assignment import gated_assignment
@@ -215,3 +216,41 @@ def test_live_columns_are_given_again_once_their_marker_is_given_up() -> None:
         made[recycle] = list(tracks.columns)
     assert made[False] == [f"M{k:03d}" for k in range(1, 7)]
     assert made[True] == ["M001"]
+
+
+def test_frames_a_live_pipeline_skipped_are_coasted_through() -> None:
+    # The packaged walk, every third frame skipped (a pipeline that fell behind): about as
+    # many columns as with every frame (34; without skip() 65, a new track each time a fast
+    # limb's prediction of the wrong time misses), and a marker that appears meanwhile is
+    # born although never seen three frames running.
+    xyz = default_motion().xyz
+    rng = np.random.default_rng(0)
+
+    def columns(skipping: bool) -> int:
+        tracks = Tracks3D(DT)
+        for f in range(len(xyz)):
+            if skipping and f % 3 == 2:
+                tracks.skip(1)
+                continue
+            seen = xyz[f][np.isfinite(xyz[f]).all(axis=1)]
+            step(tracks, seen + rng.normal(0.0, 0.3, seen.shape))
+        return len(tracks.columns)
+
+    every = columns(False)
+    assert columns(True) <= every + 5
+    tracks = Tracks3D(DT)
+    late = segment(60, np.array([-600.0, -600, 800]), np.array([0.0, 800, 0]))
+    for f in range(60):
+        if f % 3 == 2:
+            tracks.skip(1)
+            continue
+        seen = step(tracks, [[0.0, 0, 1000]] + ([late[f]] if f >= 20 else []))
+    assert seen == {"M001": 0, "M002": 1}
+
+
+def test_a_long_skip_gives_every_track_up() -> None:
+    tracks = Tracks3D(DT)
+    for f in range(10):
+        step(tracks, [[f * 5.0, 0, 1000], [0, 300, 1000]])
+    tracks.skip(round(TracksSettings().coast_s / DT) + 1)
+    assert len(tracks.id) == 0 and len(tracks.lost) == 0  # no partners: nothing kept

@@ -10,6 +10,13 @@ from openmocap.labels.fit import Expectation, candidate_scores, choose
 from openmocap.labels.model import MarkerModel
 from openmocap.labels.names import UNNAMED
 from openmocap.labels.naming import LASTING_S, SAMPLE_FRAMES
+from openmocap.labels.recover import match_expectation
+
+RECOVER_EVERY = 25
+"""Frames between two tries at naming from nothing (:meth:`OnlineNamer._recover`)."""
+STUCK_FRACTION = 0.25
+"""Fewer of the labels in view than this (or than 3) and the namer is stuck: nothing to
+name the others by."""
 
 
 class OnlineNamer:
@@ -46,6 +53,7 @@ class OnlineNamer:
         self._col_k = np.empty(0, np.int64)
         self._col_unnamed = np.empty(0, bool)
         self._lived = np.empty(0, np.int64)
+        self._tried = -RECOVER_EVERY  # the frame of the last try at naming from nothing
 
     def _see_columns(self, columns: list[str]) -> None:
         """Take in the columns created since the last frame."""
@@ -108,7 +116,11 @@ class OnlineNamer:
             keys += [(1, int(t), waiting_xyz[i]) for i, t in enumerate(np.asarray(waiting))]
         alive = set()
         tellable = self.expect.candidate.any(axis=1)
+        if self._stuck(taken, len(keys)):
+            self._recover(keys, taken, out, tracks)
         for kind, c, point in keys:
+            if (tracks if kind else out).get(c) is not None:
+                continue
             alive.add((kind, c))
             buf = self.samples.setdefault((kind, c), [])
             buf.append((np.array(point, np.float64), Y))
@@ -138,3 +150,23 @@ class OnlineNamer:
             del self.samples[key]  # a run's samples: gone with it
             self.age.pop(key, None)
         return out, tracks
+
+    def _stuck(self, taken: np.ndarray, waiting: int) -> bool:
+        """Too few named markers in view to name the others by, and enough waiting, and
+        no try in the last ``RECOVER_EVERY`` frames."""
+        labels = int(self._is_label.sum())
+        if waiting < 4 or labels < 4 or self.frame - self._tried < RECOVER_EVERY:
+            return False
+        return int((taken & self._is_label).sum()) < max(3, STUCK_FRACTION * labels)
+
+    def _recover(self, keys: list, taken: np.ndarray, out: dict[int, str],
+                 tracks: dict[int, str]) -> None:
+        """Name what the marker set's distances alone tell (:func:`match_expectation`)."""
+        self._tried = self.frame
+        free = np.flatnonzero(~taken & self._is_label)
+        xyz = np.array([point for _, _, point in keys], np.float64)
+        found = match_expectation(xyz, self.expect, free)
+        for (kind, c, _), k in zip(keys, found.tolist(), strict=True):
+            if k >= 0:
+                (tracks if kind else out)[c] = self.names[int(free[k])]
+                taken[free[k]] = True

@@ -120,6 +120,7 @@ class TrackingReconstructor(Reconstructor):
         with the take)."""
         self._log: list[tuple] = []
         self._columns_seen = 0  # of tracks.columns, looked at for a label (a namer to start)
+        self._last_index: int | None = None  # the last frame's take index
 
     def start(
         self,
@@ -148,6 +149,7 @@ class TrackingReconstructor(Reconstructor):
         self.namer = None
         self._log = []
         self._columns_seen = 0
+        self._last_index = None
         if self.name_online and (names or self.marker_model is not None):
             self._start_namer(list(names or []))
 
@@ -162,6 +164,10 @@ class TrackingReconstructor(Reconstructor):
             self._start_from(views)
         tracks = self.tracks
         assert tracks is not None
+        index = views[0].index if views else None
+        if index is not None and self._last_index is not None and index > self._last_index + 1:
+            tracks.skip(index - self._last_index - 1)  # frames a live pipeline skipped
+        self._last_index = index
         if self.frames == 0 and self.clicks:
             self._bind_clicks(views)
         priors, gates = tracks.predict()

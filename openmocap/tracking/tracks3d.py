@@ -313,6 +313,22 @@ class Tracks3D:
             track_of_point[free] = self._spawn(points.xyz[free], n_cameras[free], areas[free])
         return track_of_point
 
+    def skip(self, frames: int) -> None:
+        """``frames`` frames pass unseen (a live pipeline that fell behind skips some): every
+        track ages by them as through an occlusion, so that the next frame's predictions and
+        gates are those of its time; a confirmed track unseen for longer than ``coast_s``
+        dies, a tentative one for longer than ``hold_s`` (a skipped frame is no evidence
+        against it, as a frame that does not show it is)."""
+        frames = int(frames)
+        if frames <= 0:
+            return
+        self.frame += frames
+        self.age += frames
+        coast = max(1, round(self.p.coast_s / self.dt))
+        hold = max(1, round(self.p.hold_s / self.dt))
+        self._bury(np.where(self.confirmed, self.age > coast, self.age > hold))
+        self._predicted = np.empty((0, 3))
+
     def commit(self, points: Points3D, track_of_point: np.ndarray) -> TrackFrame:
         """Confirm tracks with enough evidence (giving them columns), update the rigid-pair
         statistics: the frame's :class:`TrackFrame`."""
