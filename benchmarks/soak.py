@@ -36,8 +36,7 @@ import numpy as np
 import psutil
 
 from openmocap.cameras.synthetic import synthetic_rig_cameras
-from openmocap.capture_command import _warm_up
-from openmocap.core import Core
+from openmocap.core import Core, warm_up
 from openmocap.output.trc import TRCWriter
 from openmocap.recording import AlignedWriter, LatencyStats, LiveCapture, TakeRecorder
 from openmocap.settings import Settings
@@ -91,7 +90,7 @@ def main() -> int:
         core = Core(capture.feeds, calibration, labels, Settings(), "the synthetic rig",
                     "the synthetic rig")
         recorder.open()
-        _warm_up(core, cameras)
+        warm_up(core.settings, cameras)
         trc = folder / "take.trc"
         writer = AlignedWriter(TRCWriter(trc, core.names, args.rate, calibration.units),
                                capture.feed)

@@ -303,12 +303,12 @@ def run_capture(args: argparse.Namespace) -> int:
         recorder.on_event = capture.event
         core = None
         if live:
-            from openmocap.core import Core
+            from openmocap.core import Core, warm_up
 
             core = Core(capture.feeds, rig.calibration, rig.labels, settings,
                         str(args.calibration or "the synthetic rig"),
                         str(args.labels or "the synthetic rig"))
-            _warm_up(core, rig.cameras)
+            warm_up(core.settings, rig.cameras)
         recorder.open()
     except BaseException:
         rig.close()
@@ -368,18 +368,6 @@ def run_capture(args: argparse.Namespace) -> int:
         raise UnusableResult(f"no 3D marker was written ({cause}); the frames are "
                              f"in {out}")
     return EXIT_OK
-
-
-def _warm_up(core: Any, cameras: list[Camera]) -> None:
-    """Run the detector once per image size before the clock starts (a detector that
-    compiles itself on first use would otherwise fall seconds behind the cameras)."""
-    import numpy as np
-
-    detector = core.detector_class(core.settings.detection)
-    for size in {tuple(c.size) for c in cameras}:
-        image = np.zeros((size[1], size[0]), np.uint8)
-        image[10:14, 10:14] = 255
-        detector.detect(image)
 
 
 class _Bar:

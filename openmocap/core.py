@@ -231,3 +231,51 @@ class Core:
             1.0 / camera.rate,
             settings.tracking.merge_ratio if self.feedback else None,
         )
+
+
+WARM_UP_FRAMES = 60
+"""Frames :func:`warm_up` runs the pipeline on."""
+
+
+def warm_up(settings: Settings, cameras: list[Camera] | tuple[Camera, ...] = (),
+            stop: Callable[[], bool] | None = None) -> None:
+    """Run the pipeline offline on :data:`WARM_UP_FRAMES` frames of a synthetic rig -- the
+    rig ``cameras`` film if they are synthetic, else two cameras of the packaged walk --
+    and the detector once on a frame of each camera's size, before a live run's first
+    frame: the kernels compiled on a first start (and loaded from numba's cache on the
+    next) are then ready before the cameras' frames count, instead of stalling the capture
+    on the first frames that need each one (it would fall seconds behind and skip).
+    ``stop()`` true ends it early. Errors are left for the live run to report."""
+    import numpy as np
+
+    from openmocap.cameras.synthetic import SyntheticCamera, synthetic_rig_cameras
+    from openmocap.synthetic.take import first_frame_labels
+
+    try:
+        detector = load_class("detector", settings.plugins.detector,
+                              "plugins.detector")(settings.detection)
+        for width, height in {tuple(c.size) for c in cameras}:
+            image = np.zeros((height, width), np.uint8)
+            image[10:14, 10:14] = 255
+            detector.detect(image)
+        if cameras and all(isinstance(c, SyntheticCamera) for c in cameras):
+            rig = [SyntheticCamera(c.scene.calibration.cameras[c.scene_index], rate=c.rate,
+                                   realtime=False, loop=False, n_frames=WARM_UP_FRAMES,
+                                   scene=c.scene, scene_index=c.scene_index) for c in cameras]
+            calibration = cameras[0].scene.calibration.subset([c.name for c in rig])
+            scene = cameras[0].scene
+        else:
+            rig, calibration = synthetic_rig_cameras(
+                2, realtime=False, loop=False, n_frames=WARM_UP_FRAMES, clutter=False)
+            scene = rig[0].scene
+        names = [c.name for c in rig]
+        labels = {cam: table for cam, table in first_frame_labels(scene).items()
+                  if cam in names}
+        core = Core(rig, calibration, labels, Settings.from_dict(settings.to_dict()))
+
+        def on_frame(i: int, markers: Markers3D, views: list[CameraView]) -> None:
+            if stop is not None and stop():
+                core.stop()
+        core.run([], on_frame)
+    except Exception:  # the live run meets the same problem and reports it
+        pass

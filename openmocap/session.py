@@ -67,9 +67,6 @@ LIVE_SETTINGS = {("detection", "threshold"), ("detection", "min_area_pct"),
                  ("detection", "max_area_pct"), ("detection", "centroid"),
                  ("tracking", "alpha"), ("tracking", "beta")}
 """Settings the detector and tracker read every frame; the others need a new core run."""
-WARM_UP_FRAMES = 60
-"""Frames the pipeline processes offline before the first live frame (see
-:meth:`Session._warm_up`)."""
 WAIT_S = 10.0
 """Longest a request waits for the worker before giving up."""
 LEARN_EVERY = 5
@@ -1249,40 +1246,11 @@ class Session:
                 self._cond.notify_all()
 
     def _warm_up(self) -> None:
-        """Run the pipeline offline on :data:`WARM_UP_FRAMES` frames of a synthetic rig (the
-        session's own, if it films one) before the first live frame, so that the kernels it
-        compiles on a first start (and loads from numba's cache on the next) are ready before
-        the cameras' frames count, instead of stalling the capture on the first frames that
-        need each one. Errors are left for the live run to report."""
+        """:func:`~openmocap.core.warm_up` before the first live frame."""
         self._preparing = "preparing the detectors and trackers (compiled on the first start)"
-        from openmocap.cameras.synthetic import SyntheticCamera, synthetic_rig_cameras
-        from openmocap.core import Core
-        from openmocap.synthetic.take import first_frame_labels
+        from openmocap.core import warm_up
 
-        try:
-            sources = [c.camera for c in self._cameras]
-            if sources and all(isinstance(c, SyntheticCamera) for c in sources):
-                cameras = [SyntheticCamera(c.scene.calibration.cameras[c.scene_index],
-                                           rate=c.rate, realtime=False, loop=False,
-                                           n_frames=WARM_UP_FRAMES, scene=c.scene,
-                                           scene_index=c.scene_index) for c in sources]
-                calibration = sources[0].scene.calibration.subset([c.name for c in cameras])
-                scene = sources[0].scene
-            else:
-                cameras, calibration = synthetic_rig_cameras(
-                    2, realtime=False, loop=False, n_frames=WARM_UP_FRAMES, clutter=False)
-                scene = cameras[0].scene
-            labels = {cam: table for cam, table in first_frame_labels(scene).items()
-                      if cam in [c.name for c in cameras]}
-            settings = Settings.from_dict(self.settings.to_dict())
-            core = Core(cameras, calibration, labels, settings)
-
-            def on_frame(i: int, markers: Markers3D, views: list[CameraView]) -> None:
-                if self._closing:
-                    core.stop()
-            core.run([], on_frame)
-        except Exception:  # the live run meets the same problem and reports it
-            pass
+        warm_up(self.settings, [c.camera for c in self._cameras], lambda: self._closing)
 
     def _adopt_pending(self, opened: list[LiveCamera]) -> None:
         """Switch to cameras asked for by :meth:`replace_cameras` or :meth:`set_calibration`."""

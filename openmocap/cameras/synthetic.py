@@ -149,6 +149,8 @@ class SyntheticCamera(Camera):
         return looped_position(index, self.n_frames, self.loop_mode, self.ease)
 
     def open(self) -> None:
+        if self.realtime and self.loop:
+            self._prepare()
         self._index = 0
         self._start = time.perf_counter()
         self._rng = np.random.default_rng([self._seed, self._k, 2])
@@ -175,21 +177,36 @@ class SyntheticCamera(Camera):
         self._index += 1
         return Frame(self.name, i, i / self.rate, image)
 
-    def _render(self, position: float) -> np.ndarray:
-        """(height, width) uint8 image of the motion at frame ``position``: at a whole frame,
-        ``Scene.render``'s, from the frame's marker light kept since the last loop; between
-        two frames, the markers drawn in the nearer one, at their pixels interpolated."""
-        scene = self.scene
+    def _prepare(self) -> None:
+        """Keep every whole frame's marker light now (as far as ``LIGHT_CACHE_BYTES`` goes),
+        rather than on the first play of the motion: computing it costs ten times a frame's
+        rendering from it, and live, on a few cameras at 100 Hz, the first seconds of a
+        capture would take the CPU the pipeline needs."""
+        for frame in range(self.n_frames):
+            if self._light_bytes >= LIGHT_CACHE_BYTES:
+                break
+            self._light_of(float(frame))
+
+    def _light_of(self, position: float) -> tuple[np.ndarray, np.ndarray]:
+        """The marker light of motion frame ``position`` (kept while the cache has room)."""
         key = round(position, 6)
         light = self._light.get(key)
         if light is None:
             pixels, radius = self._markers_at(key)
-            light = pixel_light(self.size, pixels, radius, scene.style)
+            light = pixel_light(self.size, pixels, radius, self.scene.style)
             light = (light[0].astype(np.int32), light[1])
             size = light[0].nbytes + light[1].nbytes
             if self._light_bytes + size <= LIGHT_CACHE_BYTES:
                 self._light[key] = light
                 self._light_bytes += size
+        return light
+
+    def _render(self, position: float) -> np.ndarray:
+        """(height, width) uint8 image of the motion at frame ``position``: at a whole frame,
+        ``Scene.render``'s, from the frame's marker light kept since the last loop; between
+        two frames, the markers drawn in the nearer one, at their pixels interpolated."""
+        scene = self.scene
+        light = self._light_of(position)
         clutter = None if scene.clutter is None else scene.clutter[self._k]
         return render_light(self.size, light[0], light[1], self._rng, scene.style, clutter)
 

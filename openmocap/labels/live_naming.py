@@ -12,8 +12,9 @@ from openmocap.labels.names import UNNAMED
 from openmocap.labels.naming import LASTING_S, SAMPLE_FRAMES
 from openmocap.labels.recover import match_expectation
 
-RECOVER_EVERY = 25
-"""Frames between two tries at naming from nothing (:meth:`OnlineNamer._recover`)."""
+RECOVER_S = 1.0
+"""Seconds between two tries at naming from nothing (:meth:`OnlineNamer._recover`; one
+costs tens of milliseconds)."""
 STUCK_FRACTION = 0.25
 """Fewer of the labels in view than this (or than 3) and the namer is stuck: nothing to
 name the others by."""
@@ -53,7 +54,8 @@ class OnlineNamer:
         self._col_k = np.empty(0, np.int64)
         self._col_unnamed = np.empty(0, bool)
         self._lived = np.empty(0, np.int64)
-        self._tried = -RECOVER_EVERY  # the frame of the last try at naming from nothing
+        self.recover_every = max(1, round(RECOVER_S * rate))
+        self._tried = -self.recover_every  # the frame of the last try at naming from nothing
 
     def _see_columns(self, columns: list[str]) -> None:
         """Take in the columns created since the last frame."""
@@ -153,9 +155,9 @@ class OnlineNamer:
 
     def _stuck(self, taken: np.ndarray, waiting: int) -> bool:
         """Too few named markers in view to name the others by, and enough waiting, and
-        no try in the last ``RECOVER_EVERY`` frames."""
+        no try in the last ``RECOVER_S``."""
         labels = int(self._is_label.sum())
-        if waiting < 4 or labels < 4 or self.frame - self._tried < RECOVER_EVERY:
+        if waiting < 4 or labels < 4 or self.frame - self._tried < self.recover_every:
             return False
         return int((taken & self._is_label).sum()) < max(3, STUCK_FRACTION * labels)
 

@@ -43,7 +43,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.special import logsumexp
 
 from openmocap.errors import InputError
 
@@ -245,11 +244,20 @@ def _graduated(c: _Compat, n: int, K: int, fixed: dict[int, int] | None,
                 logits[:n, a] = -np.inf
                 logits[i, a] = beta * (Q.max() + 1.0)
             for _ in range(20):  # Sinkhorn, with the slack row and column left free
-                logits[:n] -= logsumexp(logits[:n], axis=1, keepdims=True)
-                logits[:, :K] -= logsumexp(logits[:, :K], axis=0, keepdims=True)
+                logits[:n] -= _logsumexp(logits[:n], axis=1)
+                logits[:, :K] -= _logsumexp(logits[:, :K], axis=0)
             M = np.exp(logits[:n, :K])
         beta *= rate
     return M
+
+
+def _logsumexp(x: np.ndarray, axis: int) -> np.ndarray:
+    """``log(sum(exp(x)))`` along ``axis``, dimensions kept: scipy's, without its checks (a
+    tenth of the time on these small arrays, called thousands of times a match)."""
+    top = np.max(x, axis=axis, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        return top + np.log(np.sum(np.exp(x - top), axis=axis, keepdims=True))
 
 
 def _support(c: _Compat, name: np.ndarray) -> np.ndarray:
