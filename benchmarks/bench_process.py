@@ -11,8 +11,8 @@ Prints, from one run on one rendered take:
   process` on a short and a 4x longer take: neither may grow with the take's
   length.
 
-The motion is ``../shared/data/opensim/test_walking.trc`` (40 markers) when that folder is
-beside the repository, else the packaged 28-marker walk (printed).
+The motion is ``fixtures/opensim/test_walking.trc`` (40 markers) when it is there, else the
+packaged 28-marker walk (printed).
 
 Run: python benchmarks/bench_process.py [--frames 800] [--mode tracks|labelled]
 """
@@ -43,9 +43,7 @@ from openmocap.types import Frame
 ROUNDS = 5
 """Runs of the decoded frames; the fastest is the figure (the others met more of the other
 work on a shared machine)."""
-FORTY_MARKERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "opensim" / (
-    "test_walking.trc"
-)
+FORTY_MARKERS = Path(__file__).resolve().parents[1] / "fixtures" / "opensim" / "test_walking.trc"
 
 
 class DecodedCamera(Camera):

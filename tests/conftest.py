@@ -1,4 +1,4 @@
-"""Shared fixtures: the ../shared folder and small rendered takes."""
+"""Shared fixtures: the repository's ``fixtures/`` folder and small rendered takes."""
 
 from __future__ import annotations
 
@@ -8,15 +8,14 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+FIXTURES = REPO / "fixtures"
 
 
 @pytest.fixture(scope="session")
-def shared() -> Path:
-    """The read-only ../shared folder beside the repository; its absence is a failure."""
-    if not (SHARED / "data" / "SOURCES.md").is_file():
-        pytest.fail(f"{SHARED} is missing: these tests need ../shared beside the repository")
-    return SHARED
+def fixtures() -> Path:
+    """The repository's ``fixtures/`` folder: real recordings the tests read (README.md there
+    says what each is, where it is from and its licence)."""
+    return FIXTURES
 
 
 @pytest.fixture(scope="session")

@@ -45,8 +45,8 @@ def write(tmp_path: Path, text: str, name: str = "x.bvh") -> Path:
     return path
 
 
-def test_reads_cmu_131_01(shared: Path) -> None:
-    bvh = read_bvh(shared / "data" / "cmu" / "131_01.bvh")
+def test_reads_cmu_131_01(fixtures: Path) -> None:
+    bvh = read_bvh(fixtures / "cmu" / "131_01.bvh")
     skeleton = bvh.skeleton
     assert len(skeleton) == 38
     assert sum(j.is_end_site for j in skeleton.joints) == 7
@@ -63,11 +63,11 @@ def test_reads_cmu_131_01(shared: Path) -> None:
                                                                 "lowerback")]
     np.testing.assert_allclose(bvh.motion[0, :4], [5.2300, 16.9002, -33.8986, -5.4029])
     np.testing.assert_allclose(bvh.motion[-1, -1], float(
-        (shared / "data" / "cmu" / "131_01.bvh").read_text().split()[-1]))
+        (fixtures / "cmu" / "131_01.bvh").read_text().split()[-1]))
 
 
-def test_bone_lengths_are_constant_over_the_motion(shared: Path) -> None:
-    bvh = read_bvh(shared / "data" / "cmu" / "131_01.bvh")
+def test_bone_lengths_are_constant_over_the_motion(fixtures: Path) -> None:
+    bvh = read_bvh(fixtures / "cmu" / "131_01.bvh")
     positions = forward_kinematics(bvh.skeleton, bvh.motion)
     assert positions.shape == (994, 38, 3)
     bones = np.array(bvh.skeleton.bones())
@@ -104,8 +104,8 @@ def test_rotation_order_follows_the_channels() -> None:
                                atol=1e-12)
 
 
-def test_write_then_read_round_trip(shared: Path, tmp_path: Path) -> None:
-    bvh = read_bvh(shared / "data" / "cmu" / "131_01.bvh")
+def test_write_then_read_round_trip(fixtures: Path, tmp_path: Path) -> None:
+    bvh = read_bvh(fixtures / "cmu" / "131_01.bvh")
     cut = BVH(bvh.skeleton, bvh.frame_time, bvh.motion[100:110])
     write_bvh(tmp_path / "cut.bvh", cut)
     back = read_bvh(tmp_path / "cut.bvh")

@@ -25,10 +25,10 @@ FRAMES = 150
 
 
 @pytest.fixture(scope="module")
-def walk(shared: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def walk(fixtures: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """131_01 rendered by 6 cameras, processed to TRC (what was reconstructed) and to BVH."""
     folder = tmp_path_factory.mktemp("bvh")
-    skeleton = shared / "data" / "cmu" / "131_01.bvh"
+    skeleton = fixtures / "cmu" / "131_01.bvh"
     take = folder / "131_01"
     assert main(["render", str(take), "--motion", str(skeleton), "--cameras", "6",
                  "--frames", str(FRAMES), "--quiet"]) == 0
@@ -118,9 +118,9 @@ def test_blender_importer_layout(walk: dict[str, Path]) -> None:
     assert blender_layout_problems(walk["bvh"].read_text()) == []
 
 
-def test_ik_reproduces_an_exact_skeleton_motion(shared: Path) -> None:
+def test_ik_reproduces_an_exact_skeleton_motion(fixtures: Path) -> None:
     """No rendering: the CMU joints themselves, fitted back to within 0.1 mm."""
-    source = read_bvh(shared / "data" / "cmu" / "131_01.bvh")
+    source = read_bvh(fixtures / "cmu" / "131_01.bvh")
     markers = motion_from_bvh(source)  # mm, Z up, zero-offset joints merged
     frames = 100
     truth = forward_kinematics(source.skeleton, source.motion[:frames]) * CMU_SCALE

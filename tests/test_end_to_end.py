@@ -13,9 +13,9 @@ from openmocap.output.trc import read_trc
 
 
 @pytest.fixture(scope="module")
-def walk(shared: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def walk(fixtures: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     take = tmp_path_factory.mktemp("e2e") / "131_01"
-    motion = shared / "data" / "cmu" / "131_01.bvh"
+    motion = fixtures / "cmu" / "131_01.bvh"
     assert main(["render", str(take), "--motion", str(motion), "--cameras", "4",
                  "--frames", "300", "--quiet"]) == 0
     output = take.with_name("131_01.trc")

@@ -13,11 +13,11 @@ from openmocap.reconstruction.gap_fill import fill_gaps, gaps_csv, read_gaps_csv
 
 
 @pytest.fixture(scope="module")
-def walk(shared: Path) -> np.ndarray:
+def walk(fixtures: Path) -> np.ndarray:
     """walking2.c3d's busy frames at 100 Hz, (F, 44, 3) mm: real marker motion."""
     from openmocap.motion.sources import load_motion, resample, trim_missing
 
-    motion = trim_missing(load_motion(shared / "data" / "opensim" / "walking2.c3d"), 0.9)
+    motion = trim_missing(load_motion(fixtures / "opensim" / "walking2.c3d"), 0.9)
     return resample(motion, 100.0).xyz
 
 

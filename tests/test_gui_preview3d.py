@@ -8,9 +8,13 @@ Xvfb display this test starts (.ci/run installs Xvfb and Qt's xcb libraries).
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from openmocap.gui.display import virtual_display
 
@@ -95,6 +99,11 @@ sys.exit(main([]))
 
 
 def test_openmocap_opens_on_the_synthetic_rig_with_a_live_3d_preview(tmp_path: Path) -> None:
+    if shutil.which("Xvfb") is None:
+        if os.environ.get("CI"):
+            pytest.fail("Xvfb is not installed, and CI must run this test (.ci/run installs it)")
+        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb xauth and the xcb "
+                    "libraries .ci/run lists)")
     script = tmp_path / "check.py"
     script.write_text(CHECK)
     with virtual_display(1400, 900) as env:

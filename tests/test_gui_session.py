@@ -319,8 +319,8 @@ def test_bones_join_each_marker_to_its_nearest_marked_ancestor() -> None:
     assert bones_between(None, ["Hips"]) == []
 
 
-def test_names_from_a_bvh_or_a_names_file(live: Session, tmp_path: Path, shared: Path) -> None:
-    bvh = next((shared / "data").rglob("*.bvh"))
+def test_names_from_a_bvh_or_a_names_file(live: Session, tmp_path: Path, fixtures: Path) -> None:
+    bvh = next(fixtures.rglob("*.bvh"))
     names = live.load_names(bvh)
     assert names == read_bvh(bvh).skeleton.names and live.skeleton is not None
     (tmp_path / "names.txt").write_text("# markers\nHead\nLeftWrist\n")

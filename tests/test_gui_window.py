@@ -357,14 +357,14 @@ def test_open_take_says_what_went_wrong(open_window, qtbot, small_take: Path) ->
     assert window.message_bar.level == "warning"
 
 
-def test_load_a_skeleton_or_names_file(open_window, qtbot, tmp_path: Path, shared: Path) -> None:
+def test_load_a_skeleton_or_names_file(open_window, qtbot, tmp_path: Path, fixtures: Path) -> None:
     session = synthetic_session(2, settings=labelled_mode())
     window = open_window(session)
     names = tmp_path / "markers.txt"
     names.write_text("RASI\nLASI\n")
     window.load_names(names)
     assert session.names == ["RASI", "LASI"] and "2 joint names" in window.message_bar.text()
-    window.load_names(shared / "data" / "cmu" / "131_02.bvh")
+    window.load_names(fixtures / "cmu" / "131_02_excerpt.bvh")
     assert session.skeleton is not None and "Hips" in session.names
     window.load_names(tmp_path / "none.bvh")
     assert "BVH file not found" in window.message_bar.text()

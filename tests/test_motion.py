@@ -24,8 +24,8 @@ from openmocap.skeleton import forward_kinematics
 from openmocap.types import MarkerTable
 
 
-def test_bvh_markers_at_joints_and_end_sites(shared: Path) -> None:
-    path = shared / "data" / "cmu" / "131_01.bvh"
+def test_bvh_markers_at_joints_and_end_sites(fixtures: Path) -> None:
+    path = fixtures / "cmu" / "131_01.bvh"
     motion = load_motion(path)
     assert isinstance(motion, Motion) and motion.units == "mm" and motion.rate == 120.0
     assert motion.xyz.shape == (994, 28, 3)
@@ -47,8 +47,8 @@ def test_bvh_markers_at_joints_and_end_sites(shared: Path) -> None:
     assert 1350 < heights[:, motion.names.index("Head_End")].max() < 1900
 
 
-def test_bvh_bones_join_kept_markers(shared: Path) -> None:
-    motion = load_motion(shared / "data" / "cmu" / "131_01.bvh")
+def test_bvh_bones_join_kept_markers(fixtures: Path) -> None:
+    motion = load_motion(fixtures / "cmu" / "131_01.bvh")
     names = motion.names
     bones = {(names[a], names[b]) for a, b in motion.bones}
     assert ("Hips", "LeftHip") in bones  # through the dropped LHipJoint
@@ -62,8 +62,8 @@ def test_bvh_bones_join_kept_markers(shared: Path) -> None:
     np.testing.assert_allclose(lengths.std(axis=0), 0, atol=1e-6)
 
 
-def test_bvh_scale_is_a_parameter(shared: Path) -> None:
-    path = shared / "data" / "cmu" / "131_01.bvh"
+def test_bvh_scale_is_a_parameter(fixtures: Path) -> None:
+    path = fixtures / "cmu" / "131_01.bvh"
     cmu = load_motion(path)
     inches = load_motion(path, scale=1 / 0.45)
     assert inches.names == cmu.names
@@ -72,14 +72,14 @@ def test_bvh_scale_is_a_parameter(shared: Path) -> None:
         load_motion(path, scale=-1.0)
 
 
-def test_coincide_tolerance(shared: Path) -> None:
-    bvh = read_bvh(shared / "data" / "cmu" / "131_01.bvh")
+def test_coincide_tolerance(fixtures: Path) -> None:
+    bvh = read_bvh(fixtures / "cmu" / "131_01.bvh")
     every = motion_from_bvh(bvh, coincide_mm=-1.0)
     assert len(every.names) == 38
 
 
-def test_c3d(shared: Path) -> None:
-    path = shared / "data" / "opensim" / "test_walking.c3d"
+def test_c3d(fixtures: Path) -> None:
+    path = fixtures / "opensim" / "test_walking.c3d"
     motion = load_motion(path)
     assert motion.bones is None and motion.units == "mm" and motion.rate == 250.0
     assert motion.xyz.shape == (806, 40, 3)
@@ -93,9 +93,9 @@ def test_c3d(shared: Path) -> None:
     assert guess_up(motion.xyz) == "z"
 
 
-def test_trc_matches_the_same_data_as_c3d(shared: Path) -> None:
-    c3d = load_motion(shared / "data" / "opensim" / "test_walking.c3d")
-    trc = load_motion(shared / "data" / "opensim" / "test_walking.trc")
+def test_trc_matches_the_same_data_as_c3d(fixtures: Path) -> None:
+    c3d = load_motion(fixtures / "opensim" / "test_walking.c3d")
+    trc = load_motion(fixtures / "opensim" / "test_walking.trc")
     assert trc.names == c3d.names and trc.rate == pytest.approx(250.0)
     assert trc.xyz.shape == c3d.xyz.shape
     both = np.isfinite(trc.xyz).all(axis=-1) & np.isfinite(c3d.xyz).all(axis=-1)
@@ -105,8 +105,8 @@ def test_trc_matches_the_same_data_as_c3d(shared: Path) -> None:
     np.testing.assert_array_equal(np.isfinite(trc.xyz), np.isfinite(c3d.xyz))
 
 
-def test_trc_in_metres_becomes_millimetres(shared: Path) -> None:
-    motion = load_motion(shared / "data" / "opensim" / "exampleFormat.trc", up="z")
+def test_trc_in_metres_becomes_millimetres(fixtures: Path) -> None:
+    motion = load_motion(fixtures / "opensim" / "exampleFormat.trc", up="z")
     assert motion.units == "mm" and motion.xyz.shape[1] == 3
     assert np.nanmax(np.abs(motion.xyz)) > 10  # metres became mm
 
@@ -148,8 +148,8 @@ def test_resample_is_linear_and_keeps_gaps() -> None:
     assert isinstance(motion, Motion) and motion.bones.tolist() == [[0, 1]]
 
 
-def test_resample_bvh_to_100_hz(shared: Path) -> None:
-    motion = load_motion(shared / "data" / "cmu" / "131_01.bvh")
+def test_resample_bvh_to_100_hz(fixtures: Path) -> None:
+    motion = load_motion(fixtures / "cmu" / "131_01.bvh")
     at100 = resample(motion, 100.0)
     assert at100.n_frames == int((994 - 1) / 120 * 100) + 1
     np.testing.assert_allclose(at100.xyz[0], motion.xyz[0])
@@ -157,8 +157,8 @@ def test_resample_bvh_to_100_hz(shared: Path) -> None:
     np.testing.assert_allclose(at100.xyz[6], 0.8 * motion.xyz[7] + 0.2 * motion.xyz[8])
 
 
-def test_trim_missing_drops_empty_ends(shared: Path) -> None:
-    motion = load_motion(shared / "data" / "opensim" / "walking2.c3d")
+def test_trim_missing_drops_empty_ends(fixtures: Path) -> None:
+    motion = load_motion(fixtures / "opensim" / "walking2.c3d")
     trimmed = trim_missing(motion)
     fraction = np.isfinite(trimmed.xyz).all(axis=-1).mean(axis=1)
     assert fraction[0] >= 0.5 and fraction[-1] >= 0.5

@@ -257,8 +257,8 @@ def test_marker_names_that_need_quoting(tmp_path: Path) -> None:
     assert {n for n in found if " " in n or "." in n or ":" in n} == found
 
 
-def test_c3d_take_uses_the_body_cylinder(shared: Path, tmp_path: Path) -> None:
-    path = shared / "data" / "opensim" / "test_walking.c3d"
+def test_c3d_take_uses_the_body_cylinder(fixtures: Path, tmp_path: Path) -> None:
+    path = fixtures / "opensim" / "test_walking.c3d"
     take = render_take(tmp_path / "c3d", motion=path, n_cameras=4, n_frames=3, clutter=False)
     truth = load_ground_truth(take)
     assert truth.names == load_motion(path).names

@@ -20,11 +20,11 @@ from openmocap.types import MarkerTable
 
 
 @pytest.fixture(scope="module")
-def walk(shared: Path):
+def walk(fixtures: Path):
     """walking2.c3d's busy frames at 100 Hz: 44 markers, mm, Z up."""
     from openmocap.motion.sources import resample
 
-    return resample(trim_missing(load_motion(shared / "data" / "opensim" / "walking2.c3d"), 0.9),
+    return resample(trim_missing(load_motion(fixtures / "opensim" / "walking2.c3d"), 0.9),
                     100.0)
 
 
@@ -38,13 +38,13 @@ def right(names_of_rows: list[str | None], truth: list[str]) -> float:
     return float(np.mean([a == b for a, b in zip(names_of_rows, truth, strict=True)]))
 
 
-def test_load_template_from_trc_c3d_and_bvh(shared: Path, tmp_path: Path, walk) -> None:
-    static = load_template(shared / "data" / "opensim" / "subject01_static.trc")
+def test_load_template_from_trc_c3d_and_bvh(fixtures: Path, tmp_path: Path, walk) -> None:
+    static = load_template(fixtures / "opensim" / "subject01_static.trc")
     assert len(static.names) == 49 and static.xyz.shape == (49, 3)
     assert np.ptp(static.xyz[:, 2]) > 1000  # Z up, mm: a standing person
-    c3d = load_template(shared / "data" / "opensim" / "walking2.c3d")
+    c3d = load_template(fixtures / "opensim" / "walking2.c3d")
     assert len(c3d.names) == 44  # the fullest frame
-    bvh = load_template(shared / "data" / "cmu" / "131_01.bvh")
+    bvh = load_template(fixtures / "cmu" / "131_01.bvh")
     assert "Head" in bvh.names and "LeftToe_End" in bvh.names
     assert np.ptp(bvh.xyz[:, 2]) > 1000
     one = tmp_path / "one.trc"
@@ -53,13 +53,13 @@ def test_load_template_from_trc_c3d_and_bvh(shared: Path, tmp_path: Path, walk) 
     np.testing.assert_allclose(t.xyz, walk.xyz[5], atol=1e-4)
 
 
-def test_bad_template_files(shared: Path, tmp_path: Path) -> None:
+def test_bad_template_files(fixtures: Path, tmp_path: Path) -> None:
     with pytest.raises(InputError, match="template file not found"):
         load_template(tmp_path / "none.trc")
     with pytest.raises(InputError, match="unknown template format"):
         load_template(tmp_path / "x.txt")
     with pytest.raises(InputError, match="frame 5000 is out of range"):
-        load_template(shared / "data" / "opensim" / "walking2.c3d", frame=5000)
+        load_template(fixtures / "opensim" / "walking2.c3d", frame=5000)
 
 
 def test_one_frame_is_matched_to_a_nearby_pose(walk) -> None:
@@ -112,8 +112,8 @@ def test_a_whole_take_of_tracks_is_named(walk, template_frame: int) -> None:
     assert (samples * good).sum() / samples.sum() >= 0.95  # of the marker-frames
 
 
-def test_a_template_of_another_trial_of_the_same_marker_set(shared: Path, walk) -> None:
-    other = load_template(shared / "data" / "opensim" / "test_walking.c3d", frame=500)
+def test_a_template_of_another_trial_of_the_same_marker_set(fixtures: Path, walk) -> None:
+    other = load_template(fixtures / "opensim" / "test_walking.c3d", frame=500)
     assert len(other.names) == 40  # its 40 markers, all of walking2's but the head
     xyz, truth = fragments(walk, seed=1)
     found = label_table(xyz, other)
@@ -124,7 +124,7 @@ def test_a_template_of_another_trial_of_the_same_marker_set(shared: Path, walk) 
     assert all(n is None for n, k in zip(found.names, known, strict=True) if not k)
 
 
-def test_a_template_of_another_marker_set_names_almost_nothing(shared: Path, walk) -> None:
-    static = load_template(shared / "data" / "opensim" / "subject01_static.trc")
+def test_a_template_of_another_marker_set_names_almost_nothing(fixtures: Path, walk) -> None:
+    static = load_template(fixtures / "opensim" / "subject01_static.trc")
     found = label_table(fragments(walk)[0], static)
     assert found.placed < len(static.names) // 4

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from openmocap.motion.sources import default_motion
 from openmocap.reconstruction.correspondence import Points3D
@@ -254,3 +255,20 @@ def test_a_long_skip_gives_every_track_up() -> None:
         step(tracks, [[f * 5.0, 0, 1000], [0, 300, 1000]])
     tracks.skip(round(TracksSettings().coast_s / DT) + 1)
     assert len(tracks.id) == 0 and len(tracks.lost) == 0  # no partners: nothing kept
+
+
+def test_a_live_tracker_forgets_old_continuations(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Live (recycle on), a marker hidden and taken back again and again (20 times): what the
+    # tracker keeps of each continuation is forgotten after forget_s, so a long capture's
+    # memory stays flat; its name still comes back every time.
+    import openmocap.tracking.tracks3d as module
+
+    monkeypatch.setattr(module, "ALIASES_KEPT", 3)  # look early
+    tracks = Tracks3D(DT, TracksSettings(forget_s=2.0))
+    tracks.recycle = True
+    body = rigid_body(3000)
+    for f in range(3000):
+        hidden = 60 <= f % 150 < 120  # 0.6 s out of every 1.5 s: the track dies each time
+        seen = step(tracks, body[f, :4] if hidden else body[f])
+    assert seen == {"M001": 0, "M002": 1, "M003": 2, "M004": 3, "M005": 4}
+    assert 1 <= len(tracks._alias) <= 3 + 2  # those of the last forget_s, at most

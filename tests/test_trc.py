@@ -14,7 +14,7 @@ from openmocap.errors import InputError
 from openmocap.output.trc import TRCWriter, read_trc, write_trc
 from openmocap.types import Markers3D, MarkerTable
 
-OPENSIM_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "opensim"
+OPENSIM_DATA = Path(__file__).resolve().parents[1] / "fixtures" / "opensim"
 REAL_TRC = sorted(OPENSIM_DATA.glob("*.trc"))
 
 

@@ -13,14 +13,14 @@ import pytest
 from openmocap.output.c3d import read_c3d_points, write_c3d
 from openmocap.output.trc import read_trc, write_trc
 
-OPENSIM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "opensim"
+OPENSIM = Path(__file__).resolve().parents[1] / "fixtures" / "opensim"
 
 
 @pytest.fixture(scope="module")
 def walking() -> tuple[Path, Path]:
     trc, c3d_file = OPENSIM / "test_walking.trc", OPENSIM / "test_walking.c3d"
     for path in (trc, c3d_file):
-        assert path.is_file(), f"missing {path.resolve()}: these tests need ../shared"
+        assert path.is_file(), f"missing {path.resolve()}"
     return trc, c3d_file
 
 

@@ -26,8 +26,8 @@ FRAMES = 120  # of the template runs (the plain run takes all 166 busy frames)
 
 
 @pytest.fixture(scope="module")
-def take(shared: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    motion = trim_missing(load_motion(shared / "data" / "opensim" / "walking2.c3d"), 0.9)
+def take(fixtures: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    motion = trim_missing(load_motion(fixtures / "opensim" / "walking2.c3d"), 0.9)
     return render_take(tmp_path_factory.mktemp("unlabelled") / "walking2", motion,
                        n_cameras=8, rate=100.0, seed=0)
 
@@ -62,9 +62,9 @@ def test_names_from_the_takes_own_first_frame(take: Path, tmp_path: Path) -> Non
     assert set(truth.names) <= set(report.names)
 
 
-def test_names_from_another_trial_in_another_pose(shared: Path, take: Path,
+def test_names_from_another_trial_in_another_pose(fixtures: Path, take: Path,
                                                   tmp_path: Path) -> None:
-    other = shared / "data" / "opensim" / "test_walking.c3d"  # same marker set, less the head
+    other = fixtures / "opensim" / "test_walking.c3d"  # same marker set, less the head
     out = tmp_path / "named.trc"
     assert main(["process", str(take), "-o", str(out), "--no-labels", "--quiet",
                  "--frames", str(FRAMES), "--template", str(other),
@@ -81,9 +81,9 @@ def outputs(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if ".trc" in p.name)
 
 
-def test_a_template_of_another_marker_set_is_refused(shared: Path, take: Path, tmp_path: Path,
+def test_a_template_of_another_marker_set_is_refused(fixtures: Path, take: Path, tmp_path: Path,
                                                      capsys: pytest.CaptureFixture) -> None:
-    static = shared / "data" / "opensim" / "subject01_static.trc"  # other markers, other names
+    static = fixtures / "opensim" / "subject01_static.trc"  # other markers, other names
     out = tmp_path / "named.trc"
     status = main(["process", str(take), "-o", str(out), "--no-labels", "--quiet",
                    "--frames", "60", "--template", str(static)])

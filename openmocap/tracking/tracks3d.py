@@ -83,6 +83,8 @@ within this fraction of ``gate_mm`` of a fresh prediction (coasted no longer tha
 _PACKED = ("partners", "distance", "spread", "area", "position", "predicted", "coasting",
            "reach")
 """What :meth:`Tracks3D._continuations` packs of each record."""
+ALIASES_KEPT = 256
+"""Live: continuations remembered before the old ones are looked at for forgetting."""
 
 
 @dataclass
@@ -154,6 +156,7 @@ class Tracks3D:
         self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
+        self._alias_at: dict[int, int] = {}  # ... and the frame it was continued (live)
         self.lost: list[_Lost] = []
         self._packed: dict[str, np.ndarray] | None = None  # lost as arrays, None: stale
         empty3 = np.empty((0, 3))
@@ -373,6 +376,14 @@ class Tracks3D:
                     out[i] = order[j]
         return out
 
+    def _forget_aliases(self) -> None:
+        """Live: forget the continuations older than ``forget_s`` (no lost record that could
+        name the old track as a partner is left), so that a capture's memory stays flat."""
+        oldest = self.frame - self.p.forget_s / self.dt
+        for track_id in [t for t, at in self._alias_at.items() if at < oldest]:
+            del self._alias_at[track_id]
+            del self._alias[track_id]
+
     def _resolve(self, track_id: int) -> int:
         for _ in range(len(self._alias)):
             if track_id not in self._alias:
@@ -510,6 +521,8 @@ class Tracks3D:
             if not alive.all():
                 self.lost = [self.lost[i] for i in np.flatnonzero(alive).tolist()]
                 self._packed = None
+        if self.recycle and len(self._alias_at) > ALIASES_KEPT:
+            self._forget_aliases()
         if len(rows) == 0:
             self._streak = {}
             return []
@@ -577,6 +590,8 @@ class Tracks3D:
             self._restore_pairs(row, record)
             # Records that name the old track as a partner now mean the new one.
             self._alias[record.track] = int(self.id[row])
+            if self.recycle:
+                self._alias_at[record.track] = self.frame
         taken = {columns[j] for j in c.tolist()}
         if taken:
             self.lost = [lost for lost in self.lost if lost.column not in taken]
