@@ -258,7 +258,7 @@ def test_a_long_skip_gives_every_track_up() -> None:
 
 
 def test_a_live_tracker_forgets_old_continuations(monkeypatch: pytest.MonkeyPatch) -> None:
-    # Live (recycle on), a marker hidden and taken back again and again (20 times): what the
+    # Live (recycle on), a marker hidden and taken back again and again (15 times): what the
     # tracker keeps of each continuation is forgotten after forget_s, so a long capture's
     # memory stays flat; its name still comes back every time.
     import openmocap.tracking.tracks3d as module
@@ -268,7 +268,21 @@ def test_a_live_tracker_forgets_old_continuations(monkeypatch: pytest.MonkeyPatc
     tracks.recycle = True
     body = rigid_body(3000)
     for f in range(3000):
-        hidden = 60 <= f % 150 < 120  # 0.6 s out of every 1.5 s: the track dies each time
+        hidden = 60 <= f % 200 < 120  # 0.6 s out of every 2 s: the track dies each time
         seen = step(tracks, body[f, :4] if hidden else body[f])
     assert seen == {"M001": 0, "M002": 1, "M003": 2, "M004": 3, "M005": 4}
     assert 1 <= len(tracks._alias) <= 3 + 2  # those of the last forget_s, at most
+
+
+def test_a_live_glimpse_leaves_its_column_free_at_once() -> None:
+    # Live, an unnamed track seen for 0.7 s (a ghost, a glimpse of a merged blob; long
+    # enough to have rigid partners) keeps no lost record: the next new track takes its
+    # column at once, not forget_s later.
+    tracks = Tracks3D(DT)
+    tracks.recycle = True
+    for k in range(4):  # seen 0.7 s, gone 0.6 s (dead), then somewhere new
+        for _ in range(70):
+            step(tracks, [[300.0 * k, 0, 1000], [0, 800, 1000], [0, 800, 1100]])
+        for _ in range(60):
+            step(tracks, [[0, 800, 1000], [0, 800, 1100]])
+    assert len(tracks.columns) == 3  # the two steady markers, and one for the glimpses

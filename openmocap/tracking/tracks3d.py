@@ -83,6 +83,9 @@ within this fraction of ``gate_mm`` of a fresh prediction (coasted no longer tha
 _PACKED = ("partners", "distance", "spread", "area", "position", "predicted", "coasting",
            "reach")
 """What :meth:`Tracks3D._continuations` packs of each record."""
+SHORT_LIVED_S = 1.0
+"""Live: an unnamed track seen for less than this leaves no lost record (its column is
+free at once)."""
 ALIASES_KEPT = 256
 """Live: continuations remembered before the old ones are looked at for forgetting."""
 
@@ -153,6 +156,7 @@ class Tracks3D:
         columns -- and a live file's width -- stay bounded however long a capture runs.
         Offline every marker-track keeps a column of its own (the naming pass joins them)."""
         self._spare: list[int] = []  # the columns _new_column made (M###), in order
+        self._spare_set: set[int] = set()
         self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
@@ -213,6 +217,7 @@ class Tracks3D:
             if name not in self._reserved:
                 column = self._column_for(name)
                 self._spare.append(column)
+                self._spare_set.add(column)
                 return column
 
     def label(self, track_ids: np.ndarray, names: list[str]) -> None:
@@ -414,7 +419,12 @@ class Tracks3D:
         self._keep(~dead)
 
     def _remember(self, row: int) -> None:
-        """Keep a dying track's column with its rigid partners, for :meth:`_reacquire`."""
+        """Keep a dying track's column with its rigid partners, for :meth:`_reacquire`
+        (live, not that of an unnamed track seen for less than ``SHORT_LIVED_S``: a ghost,
+        a glimpse; its column is free for the next one at once)."""
+        if (self.recycle and self.hits[row] < SHORT_LIVED_S / self.dt
+                and int(self.column[row]) in self._spare_set):
+            return
         record = self._record(row)
         if len(record.partners):
             self.lost.append(record)
