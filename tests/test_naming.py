@@ -220,3 +220,32 @@ def test_live_naming_names_them_all_again_after_every_track_was_lost(which: str)
     wrong = {names[m]: n for m, n in given.items() if n != names[m]}
     assert not wrong
     assert len(given) >= 0.9 * seen
+
+
+@pytest.mark.parametrize("which", ["cmu walk", "opensim walking"])
+def test_live_naming_takes_a_name_off_a_track_that_took_another_marker(which: str) -> None:
+    # A labelled track that jumps to another marker (a merged blob that parted the wrong way)
+    # keeps misfitting its rigid partners: within 0.2 s its name is doubted, to be taken off.
+    # On the clean walk no name ever is.
+    names, xyz = _motion(which)
+    jump = 300
+    xyz = np.concatenate([xyz, xyz[::-1]] * (1 + (jump + 100) // (2 * len(xyz))))
+    seen = np.isfinite(xyz[jump:jump + 100]).all(axis=2).all(axis=0)
+    expect = Expectation.of_table(xyz[:jump:5])
+    rigid = expect.confirmed.sum(axis=1)
+    a = int(np.argmax(np.where(seen, rigid, -1)))  # a marker with rigid partners, in view
+    far = np.linalg.norm(xyz[jump] - xyz[jump, a], axis=1)
+    b = int(np.argmax(np.where(seen, far, -1)))  # the marker its track takes, far off
+    for clean in (True, False):
+        namer = OnlineNamer(names)
+        doubted = []
+        for f in range(jump + 100):
+            frame = xyz[f].copy()
+            if not clean and f >= jump:
+                frame[a] = xyz[f, b]
+            namer.step(list(names), frame)
+            doubted += [(f, c) for c in namer.doubted]
+        if clean:
+            assert doubted == []
+        else:
+            assert doubted and doubted[0][1] == a and doubted[0][0] < jump + 20

@@ -15,6 +15,9 @@ from openmocap.labels.recover import match_expectation
 RECOVER_S = 1.0
 """Seconds between two tries at naming from nothing (:meth:`OnlineNamer._recover`; one
 costs tens of milliseconds)."""
+DOUBT_FRAMES = 10
+"""Frames running a named marker must misfit most of its rigid partners (two or more) for
+its name to be taken off it (:meth:`OnlineNamer._doubt`): the track took another marker."""
 STUCK_FRACTION = 0.25
 """Fewer of the labels in view than this (or than 3) and the namer is stuck: nothing to
 name the others by."""
@@ -55,6 +58,9 @@ class OnlineNamer:
         self._col_unnamed = np.empty(0, bool)
         self._lived = np.empty(0, np.int64)
         self.recover_every = max(1, round(RECOVER_S * rate))
+        self._strikes = np.zeros(len(self.names), np.int64)
+        self.doubted: list[int] = []
+        """The columns whose name :meth:`step` found wrong this frame (to unname)."""
         self._tried = -self.recover_every  # the frame of the last try at naming from nothing
 
     def _see_columns(self, columns: list[str]) -> None:
@@ -78,6 +84,7 @@ class OnlineNamer:
         if self.prior is not None:
             self.prior = self.prior.reindexed(self.names)
         self._is_label = np.array([not UNNAMED.fullmatch(n) for n in self.names], bool)
+        self._strikes = np.concatenate([self._strikes, np.zeros(len(new), np.int64)])
         self.expect = None
         self.samples.clear()
 
@@ -111,6 +118,7 @@ class OnlineNamer:
                                                self.prior)
         self.frame += 1
         taken = np.isfinite(Y).all(axis=1)
+        self.doubted = self._doubt(Y, taken, model_k)
         out: dict[int, str] = {}
         tracks: dict[int, str] = {}
         keys = [(0, c, xyz[c]) for c in np.flatnonzero(seen & self._col_unnamed).tolist()]
@@ -172,3 +180,27 @@ class OnlineNamer:
             if k >= 0:
                 (tracks if kind else out)[c] = self.names[int(free[k])]
                 taken[free[k]] = True
+
+    def _doubt(self, Y: np.ndarray, seen: np.ndarray, model_k: np.ndarray) -> list[int]:
+        """The columns of the labels (at ``Y`` (K, 3) mm, ``seen``) that have misfit most of
+        their confirmed rigid partners in view, two or more, for ``DOUBT_FRAMES`` frames
+        running: their tracks have taken another marker (a merged blob that parted the wrong
+        way). A misfit partner of many that fit is the partner's fault, not this one's."""
+        expect = self.expect
+        if expect is None:
+            return []
+        both = seen[:, None] & seen[None, :] & expect.confirmed
+        if not both.any():
+            self._strikes[:] = 0
+            return []
+        d = np.linalg.norm(Y[:, None, :] - Y[None, :, :], axis=2)
+        with np.errstate(invalid="ignore"):
+            bad = both & (np.abs(d - expect.mean) > expect.tol)
+        n_bad = bad.sum(axis=1)
+        wrong = self._is_label & (n_bad >= 2) & (n_bad > (both & ~bad).sum(axis=1))
+        self._strikes = np.where(wrong, self._strikes + 1, 0)
+        doubted = np.flatnonzero(self._strikes >= DOUBT_FRAMES)
+        if not len(doubted):
+            return []
+        self._strikes[doubted] = 0
+        return np.flatnonzero(np.isin(model_k, doubted)).tolist()

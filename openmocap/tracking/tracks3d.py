@@ -248,6 +248,14 @@ class Tracks3D:
         for row in np.flatnonzero(self.confirmed & (self.column < 0)):
             self._give_column(row)
 
+    def unlabel(self, track_ids: np.ndarray) -> None:
+        """Take tracks ``track_ids`` off their columns (a name found wrong): each gets a
+        fresh unnamed one, and its old column is free for the marker it belongs to."""
+        for tid in np.asarray(track_ids).tolist():
+            row = np.flatnonzero(self.id == tid)
+            if len(row):
+                self._give_column(int(row[0]))
+
     def _give_column(self, row: int) -> int:
         column = self._new_column()
         self._set_column(row, column)
