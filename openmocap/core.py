@@ -6,6 +6,7 @@ imports Qt.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -33,6 +34,8 @@ from openmocap.settings import Settings
 from openmocap.tracking.base import Tracker2D
 from openmocap.tracking.labelled import LabelTracking
 from openmocap.types import CameraView, Frame, Markers3D
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -252,12 +255,6 @@ def warm_up(settings: Settings, cameras: list[Camera] | tuple[Camera, ...] = (),
     from openmocap.synthetic.take import first_frame_labels
 
     try:
-        detector = load_class("detector", settings.plugins.detector,
-                              "plugins.detector")(settings.detection)
-        for width, height in {tuple(c.size) for c in cameras}:
-            image = np.zeros((height, width), np.uint8)
-            image[10:14, 10:14] = 255
-            detector.detect(image)
         if cameras and all(isinstance(c, SyntheticCamera) for c in cameras):
             rig = [SyntheticCamera(c.scene.calibration.cameras[c.scene_index], rate=c.rate,
                                    realtime=False, loop=False, n_frames=WARM_UP_FRAMES,
@@ -272,10 +269,15 @@ def warm_up(settings: Settings, cameras: list[Camera] | tuple[Camera, ...] = (),
         labels = {cam: table for cam, table in first_frame_labels(scene).items()
                   if cam in names}
         core = Core(rig, calibration, labels, Settings.from_dict(settings.to_dict()))
+        detector = core.detector_class(settings.detection)
+        for width, height in {tuple(c.size) for c in cameras}:
+            image = np.zeros((height, width), np.uint8)
+            image[10:14, 10:14] = 255
+            detector.detect(image)
 
         def on_frame(i: int, markers: Markers3D, views: list[CameraView]) -> None:
             if stop is not None and stop():
                 core.stop()
         core.run([], on_frame)
-    except Exception:  # the live run meets the same problem and reports it
-        pass
+    except Exception as err:  # the live run meets the same problem and reports it
+        log.debug("warm-up stopped: %s", err)

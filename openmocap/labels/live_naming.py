@@ -190,9 +190,6 @@ class OnlineNamer:
         if expect is None:
             return []
         both = seen[:, None] & seen[None, :] & expect.confirmed
-        if not both.any():
-            self._strikes[:] = 0
-            return []
         d = np.linalg.norm(Y[:, None, :] - Y[None, :, :], axis=2)
         with np.errstate(invalid="ignore"):
             bad = both & (np.abs(d - expect.mean) > expect.tol)

@@ -13,10 +13,9 @@ that a left limb is told from a right one by where it is on the body.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from openmocap.labels.fit import Expectation
-from openmocap.labels.template import _Compat, _graduated, _pairwise, _support
+from openmocap.labels.template import _best_assignment, _Compat, _pairwise, _support
 
 CUTOFF_MM = 600.0
 """Point pairs farther apart are not compared (the local structure says the most)."""
@@ -52,8 +51,6 @@ def match_expectation(xyz: np.ndarray, expect: Expectation, names: np.ndarray,
     value = weight[ta, tb] * np.exp(-0.5 * np.square(gap / sigma[ta, tb]))
     p, q = np.nonzero(value > 1e-3)
     compat = _Compat(ti[p], ta[q], tj[p], tb[q], value[p, q])
-    soft = _graduated(compat, n, m, None, rate=1.3, inner=2)  # a quicker schedule: it is live
-    rows, cols = linear_sum_assignment(-soft)
-    out[rows] = cols
+    out = _best_assignment(compat, n, m, rate=1.3, inner=2)  # a quicker schedule: it is live
     out[_support(compat, out) < min_support] = -1
     return out

@@ -167,10 +167,11 @@ def match_template(
     return Match(name, support, _handedness(xyz, template.xyz, name))
 
 
-def _best_assignment(compat: _Compat, n: int, K: int, fixed: dict[int, int] | None = None
-                     ) -> np.ndarray:
-    """Graduated assignment rounded to a one-to-one assignment: (n,) template index, -1."""
-    soft = _graduated(compat, n, K, fixed)
+def _best_assignment(compat: _Compat, n: int, K: int, fixed: dict[int, int] | None = None,
+                     **schedule: float) -> np.ndarray:
+    """Graduated assignment (``schedule``: :func:`_graduated`'s ``rate``, ``inner``...)
+    rounded to a one-to-one assignment: (n,) template index, -1."""
+    soft = _graduated(compat, n, K, fixed, **schedule)
     rows, cols = linear_sum_assignment(-soft)
     name = np.full(n, -1, np.int64)
     name[rows] = cols

@@ -217,10 +217,9 @@ class TrackingReconstructor(Reconstructor):
         found, waiting = self.namer.step(
             markers.names, markers.xyz * self.mm_per_unit, frame.track[wait],
             np.asarray(points.xyz, np.float64)[wait] * self.mm_per_unit)
-        doubted = [int(frame.track[p]) for c in self.namer.doubted
-                   for p in np.flatnonzero(frame.column == c)[:1].tolist() if frame.track[p] >= 0]
-        if doubted:
-            tracks.unlabel(np.array(doubted, np.int64))
+        if self.namer.doubted:
+            tracks.unlabel(frame.track[np.isin(frame.column, self.namer.doubted)
+                                       & (frame.track >= 0)])
         ids, names = [], []
         for column, name in found.items():
             point = np.flatnonzero(frame.column == column)

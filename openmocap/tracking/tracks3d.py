@@ -156,7 +156,6 @@ class Tracks3D:
         columns -- and a live file's width -- stay bounded however long a capture runs.
         Offline every marker-track keeps a column of its own (the naming pass joins them)."""
         self._spare: list[int] = []  # the columns _new_column made (M###), in order
-        self._spare_set: set[int] = set()
         self._rigidity: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
@@ -217,7 +216,6 @@ class Tracks3D:
             if name not in self._reserved:
                 column = self._column_for(name)
                 self._spare.append(column)
-                self._spare_set.add(column)
                 return column
 
     def label(self, track_ids: np.ndarray, names: list[str]) -> None:
@@ -431,7 +429,7 @@ class Tracks3D:
         (live, not that of an unnamed track seen for less than ``SHORT_LIVED_S``: a ghost,
         a glimpse; its column is free for the next one at once)."""
         if (self.recycle and self.hits[row] < SHORT_LIVED_S / self.dt
-                and int(self.column[row]) in self._spare_set):
+                and int(self.column[row]) in self._spare):
             return
         record = self._record(row)
         if len(record.partners):
