@@ -79,6 +79,8 @@ def main() -> int:
     try:
         cameras, calibration = synthetic_rig_cameras(args.cameras, rate=args.rate,
                                                      realtime=True)
+        for camera in cameras:  # as openmocap capture does: ready before any films
+            camera.open()
         labels = first_frame_labels(cameras[0].scene)
         take = folder / "take"
         recorder = EncodingRecorder(take, {c.name: tuple(c.size) for c in cameras}, args.rate,

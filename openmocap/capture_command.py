@@ -183,6 +183,8 @@ def _open_rig(args: argparse.Namespace, sources: list[str], epoch: float) -> _Ri
             cameras, calibration = synthetic_rig_cameras(
                 args.cameras or 4, rate=args.rate or 100.0, seed=args.seed, realtime=True)
             rig.cameras, rig.calibration = list(cameras), calibration
+            for camera in cameras:  # before any films: each starts its clock when grabbed
+                camera.open()
             rig.labels = first_frame_labels(cameras[0].scene)
             rig.mode = "index"
             return rig

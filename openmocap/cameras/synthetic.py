@@ -131,6 +131,7 @@ class SyntheticCamera(Camera):
         self.n_frames = scene.n_frames if n_frames is None else min(n_frames, scene.n_frames)
         self._seed = seed
         self._index = 0
+        self._opened = False
         self._start: float | None = None
         self._rng = np.random.default_rng([seed, scene_index, 2])
         self._light: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -149,13 +150,18 @@ class SyntheticCamera(Camera):
         return looped_position(index, self.n_frames, self.loop_mode, self.ease)
 
     def open(self) -> None:
+        """Ready the camera (live, its frames' marker light); its clock starts with the first
+        :meth:`grab`, as a real camera's stream does, so that cameras opened one after the
+        other still film in step."""
         if self.realtime and self.loop:
             self._prepare()
         self._index = 0
-        self._start = time.perf_counter()
+        self._opened = True
+        self._start = None
         self._rng = np.random.default_rng([self._seed, self._k, 2])
 
     def close(self) -> None:
+        self._opened = False
         self._start = None
 
     def __len__(self) -> int:
@@ -164,8 +170,10 @@ class SyntheticCamera(Camera):
         return self.n_frames
 
     def grab(self) -> Frame | None:
-        if self._start is None:
+        if not self._opened:
             self.open()
+        if self._start is None:
+            self._start = time.perf_counter()
         i = self._index
         if not self.loop and i >= self.n_frames:
             return None

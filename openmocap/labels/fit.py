@@ -16,7 +16,6 @@ exchanged. Distances are millimetres.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,71 +168,96 @@ class Expectation:
                    np.asarray(n), noise_mm)
 
 
+PAIR_BLOCK = 1 << 18
+"""Frames x pairs :func:`robust_statistics` takes at a time (a few MB of arrays)."""
+
+
 def robust_statistics(xyz: np.ndarray, max_frames: int = 1500) -> tuple[np.ndarray, ...]:
     """Per pair of the columns of ``xyz`` (F, K, 3) mm: frames together, median distance, its
     spread (the 5th to 95th percentile over 3.29, a Gaussian's standard deviation: a few wrong
     samples do not widen it, a pair that moves only now and then still shows it), the 1st and
     99th percentiles, how far (mm) the vector between them turned (the largest range of
     one of its coordinates; 0 for a pair that only translated), and how far the two
-    travelled together (the same for their positions); each (K, K), NaN where never
-    together."""
+    travelled together (the same for their positions, the lesser of the two); each (K, K),
+    NaN where never together (a marker is seen in a frame where its 3 coordinates are
+    finite). Over at most ``max_frames`` frames, evenly spaced."""
     x = xyz[::max(1, -(-len(xyz) // max_frames))]
     K = x.shape[1]
     shape = (K, K)
     med, spread = np.full(shape, np.nan), np.full(shape, np.nan)
     low, high = np.full(shape, np.nan), np.full(shape, np.nan)
     moved, travel = np.zeros(shape), np.zeros(shape)
-    n = np.zeros(shape, np.int64)
     if len(x) == 0 or K == 0:
-        return n, med, spread, low, high, moved, travel
+        return np.zeros(shape, np.int64), med, spread, low, high, moved, travel
     seen = np.isfinite(x).all(axis=2)
-    for a in range(K):  # (F, K) at a time
-        (n[a], med[a], spread[a], low[a], high[a], moved[a],
-         travel[a]) = pair_row(x, seen, a, seen[:, a])
-    np.fill_diagonal(med, np.nan)
-    return n, med, spread, low, high, moved, np.minimum(travel, travel.T)
+    together = seen.T.astype(np.float64)
+    n = np.rint(together @ together.T).astype(np.int64)
+    ia, ib = np.nonzero(np.triu(n > 0, 1))
+    xt, st = _by_marker(x, seen)
+    step = max(1, PAIR_BLOCK // len(x))
+    for s in range(0, len(ia), step):
+        a, b = ia[s:s + step], ib[s:s + step]
+        q1, q5, q50, q95, q99, m, ta, tb = _pair_statistics(xt, st, a, b)
+        for out, value in ((med, q50), (spread, (q95 - q5) / 3.29), (low, q1), (high, q99),
+                           (moved, m), (travel, np.minimum(ta, tb))):
+            out[a, b] = out[b, a] = value
+    return n, med, spread, low, high, moved, travel
 
 
 def pair_row(x: np.ndarray, seen: np.ndarray, a: int, rows: np.ndarray
-              ) -> tuple[np.ndarray, ...]:
-    """:func:`robust_statistics` of marker ``a`` with every marker, over frames ``rows``:
-    (n, median, spread, low, high, turned, travel), each (K,)."""
+             ) -> tuple[np.ndarray, ...]:
+    """:func:`robust_statistics` of marker ``a`` with every marker, over frames ``rows``
+    (F,) bool of ``x`` (F, K, 3) mm, ``seen`` (F, K): (n, median, spread, low, high, turned,
+    travel), each (K,); ``travel`` is how far ``a`` travelled (not the lesser of the two)."""
     K = x.shape[1]
     n = np.zeros(K, np.int64)
     med, spread = np.full(K, np.nan), np.full(K, np.nan)
     low, high = np.full(K, np.nan), np.full(K, np.nan)
-    moved = np.zeros(K)
-    travel = np.zeros(K)
-    if rows.any():
-        xa = x[rows, a]
-        d = np.linalg.norm(xa[:, None, :] - x[rows], axis=2)  # NaN where not seen
-        n = np.isfinite(d).sum(axis=0)
-        has = n > 0
-        has[a] = False
-        if has.any():
-            q = _quantiles(d[:, has], n[has], (0.01, 0.05, 0.5, 0.95, 0.99))
-            med[has], spread[has] = q[2], (q[3] - q[1]) / 3.29
-            low[has], high[has] = q[0], q[4]
-            rel = xa[:, None, :] - x[rows][:, has]  # (R, k, 3), NaN where b not seen
-            both = np.isfinite(rel)
-            moved[has] = _span(rel, both)
-            travel[has] = _span(np.broadcast_to(xa[:, None, :], rel.shape), both)
+    moved, travel = np.zeros(K), np.zeros(K)
+    sr = seen[rows]
+    n = (sr & sr[:, a:a + 1]).sum(axis=0)
+    has = n > 0
+    has[a] = False
+    b = np.flatnonzero(has)
+    if len(b):
+        xt, st = _by_marker(x[rows], sr)
+        q1, q5, q50, q95, q99, m, ta, _ = _pair_statistics(xt, st, np.full(len(b), a), b)
+        med[b], spread[b], low[b], high[b] = q50, (q95 - q5) / 3.29, q1, q99
+        moved[b], travel[b] = m, ta
     return n, med, spread, low, high, moved, travel
 
 
+def _by_marker(x: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` (F, K, 3) and ``seen`` (F, K) laid out marker first, frames last: (K, 3, F) and
+    (K, F), so that what :func:`_pair_statistics` reduces over frames is contiguous."""
+    return np.ascontiguousarray(x.transpose(1, 2, 0)), np.ascontiguousarray(seen.T)
+
+
+def _pair_statistics(xt: np.ndarray, st: np.ndarray, a: np.ndarray, b: np.ndarray
+                     ) -> tuple[np.ndarray, ...]:
+    """For pairs ``a``, ``b`` (p,) of the markers ``xt`` (K, 3, F) mm seen ``st`` (K, F), over
+    the frames both are seen in: the 1st, 5th, 50th, 95th and 99th percentiles of their
+    distance (nearest rank), how far the vector between them turned, and how far each
+    travelled (see :func:`robust_statistics`); each (p,)."""
+    both = st[a] & st[b]  # (p, F)
+    n = both.sum(axis=1)
+    rel = xt[a] - xt[b]  # (p, 3, F)
+    d = np.sqrt(rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1] + rel[:, 2] * rel[:, 2])
+    d[~both] = np.nan
+    ordered = np.sort(d, axis=1)  # NaN last
+    rows = np.arange(len(a))
+    q = [ordered[rows, np.round(f * (n - 1)).astype(np.int64)]
+         for f in (0.01, 0.05, 0.5, 0.95, 0.99)]
+    use = both[:, None, :]
+    return (*q, _span(rel, use), _span(xt[a], use), _span(xt[b], use))
+
+
 def _span(v: np.ndarray, use: np.ndarray) -> np.ndarray:
-    """(k,) the largest range of a coordinate of ``v`` (R, k, 3) over the rows ``use``."""
-    high = np.where(use, v, -np.inf).max(axis=0)
-    low = np.where(use, v, np.inf).min(axis=0)
-    return np.where(np.isfinite(high - low), high - low, 0.0).max(axis=1)
-
-
-def _quantiles(d: np.ndarray, n: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
-    """Quantiles ``qs`` of each column of ``d`` (R, k) over its ``n`` (k,) finite values,
-    nearest rank: (len(qs), k). (``np.nanpercentile`` loops over columns; this sorts once.)"""
-    ordered = np.sort(d, axis=0)  # NaN last
-    cols = np.arange(d.shape[1])
-    return np.stack([ordered[np.round(q * (n - 1)).astype(np.int64), cols] for q in qs])
+    """(p,) the largest range of a coordinate of ``v`` (p, 3, F) over the frames ``use``
+    (p, 1, F); 0 where there are none."""
+    v = np.where(use, v, np.nan)
+    extent = np.fmax.reduce(v, axis=2) - np.fmin.reduce(v, axis=2)  # NaN: no frame
+    return np.where(np.isfinite(extent), extent, 0.0).max(axis=1)
 
 
 def candidate_scores(x: np.ndarray, named: np.ndarray, expect: Expectation
@@ -255,10 +279,9 @@ def candidate_scores(x: np.ndarray, named: np.ndarray, expect: Expectation
     steady : (K,) mm, the standard deviation of the distance to each named marker.
     """
     rel_xyz = x[:, None, :] - named  # (T, K, 3)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN partners
-        turned = np.nan_to_num((np.nanmax(rel_xyz, axis=0) - np.nanmin(rel_xyz, axis=0)
-                                ).max(axis=1))
+    # fmax/fmin skip NaN (a partner not seen) and give NaN where all are: no turn known.
+    turned = np.nan_to_num((np.fmax.reduce(rel_xyz, axis=0) - np.fmin.reduce(rel_xyz, axis=0)
+                            ).max(axis=1))
     d = np.linalg.norm(rel_xyz, axis=2)  # (T, K)
     ok = np.isfinite(d)
     d = np.where(ok, d, 0.0)
@@ -266,9 +289,11 @@ def candidate_scores(x: np.ndarray, named: np.ndarray, expect: Expectation
     gap = np.abs(d[None, :, :] - expect.mean[:, None, :])
     fit = (rel & (gap <= expect.tol[:, None, :])).sum(axis=1)
     total = rel.sum(axis=1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        steady = np.nan_to_num(np.nanstd(np.where(ok, d, np.nan), axis=0), nan=np.inf)  # (K,)
+    # np.nanstd over the frames seen, without its warning for a partner never seen.
+    count = ok.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dev = np.where(ok, d - d.sum(axis=0) / count, 0.0)
+        steady = np.nan_to_num(np.sqrt((dev * dev).sum(axis=0) / count), nan=np.inf)  # (K,)
     outside = ok[None] & ((d[None] < expect.low[:, None, :]) | (d[None] > expect.high[:, None, :]))
     return fit, total, outside.any(axis=2).sum(axis=1), turned, steady
 

@@ -62,6 +62,8 @@ class OnlineNamer:
         self.doubted: list[int] = []
         """The columns whose name :meth:`step` found wrong this frame (to unname)."""
         self._tried = -self.recover_every  # the frame of the last try at naming from nothing
+        self._pairs_of: Expectation | None = None
+        self._pairs: tuple[np.ndarray, ...] = ()
 
     def _see_columns(self, columns: list[str]) -> None:
         """Take in the columns created since the last frame."""
@@ -186,15 +188,19 @@ class OnlineNamer:
         their confirmed rigid partners in view, two or more, for ``DOUBT_FRAMES`` frames
         running: their tracks have taken another marker (a merged blob that parted the wrong
         way). A misfit partner of many that fit is the partner's fault, not this one's."""
-        expect = self.expect
-        if expect is None:
+        if self.expect is None:
             return []
-        both = seen[:, None] & seen[None, :] & expect.confirmed
-        d = np.linalg.norm(Y[:, None, :] - Y[None, :, :], axis=2)
-        with np.errstate(invalid="ignore"):
-            bad = both & (np.abs(d - expect.mean) > expect.tol)
-        n_bad = bad.sum(axis=1)
-        wrong = self._is_label & (n_bad >= 2) & (n_bad > (both & ~bad).sum(axis=1))
+        if self._pairs_of is not self.expect:  # the confirmed pairs, (a, b) and (b, a)
+            a, b = np.nonzero(self.expect.confirmed)
+            self._pairs = (a, b, self.expect.mean[a, b], self.expect.tol[a, b])
+            self._pairs_of = self.expect
+        a, b, mean, tol = self._pairs
+        both = seen[a] & seen[b]
+        a, b, mean, tol = a[both], b[both], mean[both], tol[both]
+        bad = np.abs(np.linalg.norm(Y[a] - Y[b], axis=1) - mean) > tol
+        K = len(Y)
+        n_bad = np.bincount(a[bad], minlength=K)
+        wrong = self._is_label & (n_bad >= 2) & (n_bad > np.bincount(a[~bad], minlength=K))
         self._strikes = np.where(wrong, self._strikes + 1, 0)
         doubted = np.flatnonzero(self._strikes >= DOUBT_FRAMES)
         if not len(doubted):

@@ -160,6 +160,7 @@ class Tracks3D:
         self._streak: dict[tuple[int, int], int] = {}  # (track id, column) -> frames it fits
         self._alias: dict[int, int] = {}  # id of a track continued by another -> its id
         self._alias_at: dict[int, int] = {}  # ... and the frame it was continued (live)
+        self._alias_table: tuple[np.ndarray, np.ndarray] | None = None  # _alias, sorted
         self.lost: list[_Lost] = []
         self._packed: dict[str, np.ndarray] | None = None  # lost as arrays, None: stale
         empty3 = np.empty((0, 3))
@@ -376,15 +377,14 @@ class Tracks3D:
             out = np.full(len(track_ids), -1, np.int64)
             out[hit] = order[pos[hit]]
         missing = np.flatnonzero((out < 0) & (track_ids >= 0)) if self._alias else []
-        if len(missing):  # ids of tracks continued by others (rare): follow them
+        if len(missing):  # ids of tracks continued by others: follow them
             if order is None:
                 order = np.argsort(self.id)
                 ids = self.id[order]
-            for i in missing.tolist():
-                tid = self._resolve(int(track_ids[i]))
-                j = min(int(np.searchsorted(ids, tid)), len(ids) - 1)
-                if ids[j] == tid:
-                    out[i] = order[j]
+            tid = self._resolve_all(track_ids[missing])
+            j = np.minimum(np.searchsorted(ids, tid), len(ids) - 1)
+            hit = ids[j] == tid
+            out[missing[hit]] = order[j[hit]]
         return out
 
     def _forget_aliases(self) -> None:
@@ -394,13 +394,24 @@ class Tracks3D:
         for track_id in [t for t, at in self._alias_at.items() if at < oldest]:
             del self._alias_at[track_id]
             del self._alias[track_id]
+            self._alias_table = None
 
-    def _resolve(self, track_id: int) -> int:
-        for _ in range(len(self._alias)):
-            if track_id not in self._alias:
+    def _resolve_all(self, track_ids: np.ndarray) -> np.ndarray:
+        """The ids of the tracks that now continue ``track_ids`` (k,), through
+        :attr:`_alias` (a track continued by one later continued by another...)."""
+        if self._alias_table is None:
+            keys = np.fromiter(self._alias.keys(), np.int64, len(self._alias))
+            order = np.argsort(keys)
+            self._alias_table = (keys[order], np.fromiter(
+                self._alias.values(), np.int64, len(self._alias))[order])
+        keys, targets = self._alias_table
+        for _ in range(len(keys)):
+            j = np.minimum(np.searchsorted(keys, track_ids), len(keys) - 1)
+            hit = keys[j] == track_ids
+            if not hit.any():
                 break
-            track_id = self._alias[track_id]
-        return track_id
+            track_ids = np.where(hit, targets[j], track_ids)
+        return track_ids
 
     def rigidity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((T, T) bool rigid partners, (T, T) mean distance, (T, T) its spread), units."""
@@ -606,6 +617,7 @@ class Tracks3D:
             self._restore_pairs(row, record)
             # Records that name the old track as a partner now mean the new one.
             self._alias[record.track] = int(self.id[row])
+            self._alias_table = None
             if self.recycle:
                 self._alias_at[record.track] = self.frame
         taken = {columns[j] for j in c.tolist()}
