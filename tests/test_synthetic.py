@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 import tomllib
 from pathlib import Path
 
@@ -332,3 +333,20 @@ def test_a_looping_camera_starts_again() -> None:
     with pytest.raises(TypeError):
         len(camera)
     assert isinstance(camera.scene.motion, Motion) and camera.scene.motion.rate == 50.0
+
+
+def test_a_live_camera_starts_filming_when_first_grabbed_not_when_opened() -> None:
+    # Opening a live synthetic camera takes a while (its frames' marker light): a rig opened
+    # camera by camera must still film in step, so none may count the time before its
+    # first grab as frames already due.
+    first, second = synthetic_rig_cameras(2, realtime=True, n_frames=40)[0]
+    first.open()
+    time.sleep(0.3)  # the second camera's opening
+    second.open()
+    for camera in (first, second):
+        start = time.perf_counter()
+        frames = [camera.grab() for _ in range(6)]
+        elapsed = time.perf_counter() - start
+        assert [f.index for f in frames] == list(range(6))
+        assert elapsed >= 5 / camera.rate - 0.005  # paced from its first frame, no burst
+        camera.close()
