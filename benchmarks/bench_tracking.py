@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from openmocap.reconstruction.base import RunContext
 from openmocap.reconstruction.tracking import TrackingReconstructor
 from openmocap.settings import Settings
 from openmocap.synthetic.rig import make_rig
@@ -85,7 +86,7 @@ def run(n_markers: int, n_frames: int, n_cameras: int, rate: float = 100.0) -> d
     settings = Settings()
     rec = TrackingReconstructor(rig, settings.reconstruction)
     labels = [f"L{k:03d}" for k in range(n_markers)]
-    rec.start(rate, settings.tracks, labels)
+    rec.start(RunContext(rate, labels, settings=settings))
     names = [c.name for c in rig.cameras]
     total, corr, cpu, naming = [], [], [], []
     rec.correspondence.find = _timed(rec.correspondence.find, corr)  # type: ignore

@@ -255,8 +255,8 @@ def finish_chunks(take: Path, output: Path, options: BatchOptions, *chunks) -> T
 
             template = load_template(options.template, options.template_frame)
         first = chunks[0]
-        stitched = stitch([Chunk(c.start, c.names, c.xyz, c.residual, c.born, c.fill)
-                           for c in chunks],
+        stitched = stitch([Chunk(c.start, c.names, c.xyz, c.residual, c.born, c.fill,
+                                 c.seen_by) for c in chunks],
                           first.labelled)
         summary = RunSummary(len(stitched.xyz), chunk_seconds)
         measure = None
@@ -272,7 +272,7 @@ def finish_chunks(take: Path, output: Path, options: BatchOptions, *chunks) -> T
             units=first.units, n_cameras=first.n_cameras, labelled=set(first.labelled),
             skeleton=skeleton, template=template, fill_gaps=options.fill_gaps,
             naming=(None, None) if first.labelled else None, measure=measure,
-            usable=_usable(chunks, options.settings or Settings()),
+            usable=_usable(chunks, options.settings or Settings()), seen_by=stitched.cameras,
         )
     except Exception as err:
         return TakeReport(take, output, FAILED, seconds=chunk_seconds, error=_one_line(err, take))

@@ -17,7 +17,7 @@ from openmocap.cameras.base import Camera
 from openmocap.errors import InputError, UnusableResult
 
 EXIT_OK, EXIT_FAILED = 0, 1
-SOURCES = "synthetic | v100 | opencv:N"
+SOURCES = "synthetic | v100 | opencv:N | module:Class (a camera plug-in)"
 
 
 def _hex(text: str) -> int:
@@ -112,12 +112,12 @@ def _validate(args: argparse.Namespace) -> list[str]:
 
     sources = args.source or ["synthetic"]
     for source in sources:
-        if source not in ("synthetic", "v100") and not source.startswith("opencv:"):
-            raise InputError("--source", f"unknown source {source!r} (sources: {SOURCES})")
         if source.startswith("opencv:"):
             from openmocap.cameras.opencv import parse_index
 
             parse_index(source)
+        elif source not in ("synthetic", "v100"):
+            _plugin_camera(source)  # one line if it is none
     for flag, value in (("--duration", args.duration), ("--rate", args.rate),
                         ("--buffer-mb", args.buffer_mb)):
         if value is not None and not value > 0:
@@ -130,7 +130,8 @@ def _validate(args: argparse.Namespace) -> list[str]:
         raise InputError("--source", "give synthetic or v100 once (use --cameras for more)")
     if "synthetic" in sources and len(sources) > 1:
         raise InputError("--source", "synthetic cameras cannot be mixed with real ones")
-    if len(set(sources)) != len(sources):
+    devices = [s for s in sources if s in ("synthetic", "v100") or s.startswith("opencv:")]
+    if len(set(devices)) != len(devices):  # a plug-in's source may repeat: one camera each
         raise InputError("--source", "the same camera is given twice")
     if args.labels is not None and args.calibration is None:
         raise InputError("--labels", "labels need the rig's --calibration too")
@@ -192,6 +193,11 @@ def _open_rig(args: argparse.Namespace, sources: list[str], epoch: float) -> _Ri
             name = f"cam{len(rig.cameras)}"
             if source == "v100":
                 rig.cameras += _open_v100(args, len(rig.cameras), epoch)
+            elif not source.startswith("opencv:"):
+                camera = _plugin_camera(source).from_source(
+                    name, rate=args.rate, size=args.size, epoch=epoch)
+                camera.open()
+                rig.cameras.append(camera)
             else:
                 from openmocap.cameras.opencv import OpenCVCamera, parse_index
 
@@ -209,6 +215,20 @@ def _open_rig(args: argparse.Namespace, sources: list[str], epoch: float) -> _Ri
         rig.close()
         raise
     return rig
+
+
+def _plugin_camera(source: str) -> type[Camera]:
+    """The camera class a ``--source`` names (``module:Class``, ``file.py:Class`` or an
+    ``openmocap.cameras`` entry point)."""
+    from openmocap.plugins import load_class
+
+    try:
+        return load_class("camera", source, "--source")
+    except InputError as err:
+        if ":" in source:
+            raise
+        raise InputError("--source", f"unknown source {source!r} (sources: {SOURCES})"
+                         ) from err
 
 
 def _open_v100(args: argparse.Namespace, first: int, epoch: float) -> list[Camera]:

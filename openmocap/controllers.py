@@ -30,15 +30,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from openmocap.cameras.base import Camera
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerSink
 from openmocap.reconstruction.base import Reconstructor
 from openmocap.reconstruction.triangulation import CameraArrays
 from openmocap.tracking.base import DETECT_BATCH, Detector
 from openmocap.tracking.labelled import Feedback3D, LabelTracking
-from openmocap.types import CameraView, Frame, Markers3D, Tracked2D
+from openmocap.types import MM_PER_UNIT, CameraView, Frame, Markers3D, Tracked2D
 
 QUEUE_FRAMES = 32
-MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 _END = None
 
 FrameCallback = Callable[[int, Markers3D, list[CameraView]], None]
@@ -248,7 +247,7 @@ class CaptureController(threading.Thread):
         self,
         videos: list[VideoController],
         reconstructor: Reconstructor,
-        writers: list[MarkerWriter],
+        writers: list[MarkerSink],
         signals: Signals,
         on_frame: FrameCallback | None = None,
         tracking: list[LabelTracking] | None = None,

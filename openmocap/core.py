@@ -26,10 +26,9 @@ from openmocap.controllers import (
 from openmocap.errors import InputError
 from openmocap.labels.labels_file import Labels, label_names
 from openmocap.labels.model import MarkerModel
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerSink
 from openmocap.plugins import load_class
-from openmocap.reconstruction.base import Reconstructor
-from openmocap.reconstruction.tracking import TrackingReconstructor
+from openmocap.reconstruction.base import Reconstructor, RunContext
 from openmocap.settings import Settings
 from openmocap.tracking.base import Tracker2D
 from openmocap.tracking.labelled import LabelTracking
@@ -142,7 +141,7 @@ class Core:
 
     def run(
         self,
-        writers: list[MarkerWriter],
+        writers: list[MarkerSink],
         on_frame: FrameCallback | None = None,
         keep_partial: bool = False,
         on_grab: Callable[[Frame], None] | None = None,
@@ -159,22 +158,13 @@ class Core:
         self.signals = Signals()
         settings = self.settings
         reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
-        if self.marker_model is not None:
-            reconstructor.marker_model = self.marker_model
         self.reconstructor = reconstructor
-        if self.tracks_mode:
-            tracking = None
-            if isinstance(reconstructor, TrackingReconstructor):
-                reconstructor.keep_tentative = self.keep_tentative
-                reconstructor.name_online = self.name_online
-                width, height = self.cameras[0].size
-                reconstructor.start(
-                    self.rate, settings.tracks, self.names, self.labels,
-                    settings.tracking.gate_px(width, height), self.calibration_source,
-                    self.first_frame,
-                )
-        else:
-            tracking = [self._label_tracking(camera) for camera in self.cameras]
+        reconstructor.start(RunContext(
+            self.rate, list(self.names), self.labels, settings, tuple(self.cameras[0].size),
+            self.calibration_source, self.first_frame, self.marker_model, self.name_online,
+            self.keep_tentative))
+        tracking = None if self.tracks_mode else [self._label_tracking(camera)
+                                                  for camera in self.cameras]
         feedback = self.feedback
         self.videos = [
             VideoController(camera, self.detector_class(settings.detection), self.signals,
@@ -219,8 +209,7 @@ class Core:
         times = StageTimes()
         for thread in threads:
             times.add(thread.times)
-        if isinstance(reconstructor, TrackingReconstructor):
-            self.names = reconstructor.names
+        self.names = reconstructor.names  # tracks: the columns found, labels first
         return RunSummary(self.capture.frames, time.perf_counter() - start, times, self.names)
 
     def _label_tracking(self, camera: Camera) -> LabelTracking:

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,14 +19,14 @@ from openmocap.core import Core, RunSummary
 from openmocap.errors import InputError, UnusableResult
 from openmocap.labels.labels_file import Labels, label_names, read_labels
 from openmocap.output.atomic import check_output
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerSink, MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.reconstruction.outcome import Outcome
 from openmocap.reconstruction.tracking import TrackingReconstructor
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
 from openmocap.take import Take, open_take
-from openmocap.types import Markers3D
+from openmocap.types import MM_PER_UNIT, Markers3D
 
 
 @dataclass
@@ -71,7 +70,7 @@ def make_writer(
     it the BVH writer raises :class:`InputError`).
     """
     writer_class = load_class("writer", fmt, "--format")
-    if skeleton is not None and "skeleton" in inspect.signature(writer_class).parameters:
+    if writer_class.needs_skeleton:
         return writer_class(output, names, rate, units, skeleton=skeleton)
     return writer_class(output, names, rate, units)
 
@@ -201,7 +200,7 @@ def process_take(
     usable = table_check(outcome, threshold, calibration_path)
     if not offline:
         writer = _Deferred(make_writer(fmt, output, core.names, take.rate, rig.units, skeleton))
-        residuals = _ResidualMean(output, core.names, take.rate, rig.units)
+        residuals = _ResidualMean()
         summary = core.run([writer, residuals], each_frame)
         problem = outcome.problem(threshold, str(calibration_path))
         writer.finish(problem is None or force)
@@ -210,7 +209,7 @@ def process_take(
         decode = sum(c.decode_seconds for c in cameras)
         return ProcessResult(output, summary, len(cameras), decode, warnings,
                              mean_residual=residuals.mean, unusable=problem)
-    collector = _Collector(output, core.names, take.rate, rig.units)
+    collector = _Collector(core.names)
     core.marker_model = marker_model
     core.keep_tentative = naming
     summary = core.run([collector], each_frame)
@@ -282,7 +281,6 @@ def write_markers(
         named = np.array([j for j, n in enumerate(names) if not is_unnamed(n)], np.int64)
         if measure is not None and len(measure[0]) == len(xyz):
             from openmocap.reconstruction.refind import refind
-            from openmocap.reconstruction.tracking import MM_PER_UNIT
 
             pois, calibration, settings = measure
             mm = MM_PER_UNIT.get(units, 1.0)
@@ -304,17 +302,13 @@ def write_markers(
     if problem is not None and not force:
         raise UnusableResult(f"{problem}; nothing written (--force writes it)")
     writer = make_writer(fmt, output, names, rate, units, skeleton)
-    # Writers that can flag filled samples themselves (C3D: residual, CSV: a column) are
-    # told which; the sidecar lists them for every format (TRC has no place for them).
-    flags = "filled" in inspect.signature(writer.write).parameters
+    # The writer flags the filled samples where its format can (C3D: the residual, CSV: a
+    # column); the sidecar lists them for every format.
     sidecar = None
     try:
         for f in range(len(xyz)):
-            markers = Markers3D(list(names), xyz[f], residual[f], seen_by[f])
-            if flags:
-                writer.write(markers, filled=mask[f])
-            else:
-                writer.write(markers)
+            writer.write(Markers3D(list(names), xyz[f], residual[f], seen_by[f]),
+                         filled=mask[f])
         if fill_gaps is not None:
             from openmocap.output.atomic import write_atomic
             from openmocap.reconstruction.gap_fill import gaps_csv
@@ -347,7 +341,6 @@ def _name_from_model(names: list[str], xyz: np.ndarray, residual: np.ndarray,
     """The second pass of ``process``: one column per named marker (see :func:`process_take`),
     the unnamed ones kept (``write_markers`` drops them after looking again)."""
     from openmocap.labels.naming import name_table
-    from openmocap.reconstruction.tracking import MM_PER_UNIT
 
     model, source = naming
     mm = MM_PER_UNIT.get(units, 1.0)
@@ -439,6 +432,8 @@ class TakeChunk:
     outcome: Outcome | None = None
     """What the chunk's cameras found, for saying why a take reconstructed nothing."""
     calibration_path: Path | None = None
+    seen_by: np.ndarray | None = None
+    """(stop - start, n, C) bool, the cameras that saw each sample."""
 
 
 def take_frames(take_path: str | Path, rate: float | None = None) -> int:
@@ -482,7 +477,7 @@ def process_chunk(
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path), start)
     core.name_online = False
     core.keep_tentative = naming
-    collector = _Collector(take.path, core.names, take.rate, rig.units)
+    collector = _Collector(core.names)
     seen_pois = _PoiRecord()
     outcome = Outcome(take.cameras)
 
@@ -500,7 +495,8 @@ def process_chunk(
     return TakeChunk(start, start + len(xyz), names, xyz, residual, summary, len(cameras),
                      decode, take.rate, rig.units, len(rig), label_names(clicks),
                      collector.born(), fill, seen_pois.frames if naming else None,
-                     core.calibration if naming else None, outcome, calibration_path)
+                     core.calibration if naming else None, outcome, calibration_path,
+                     collector.cameras(len(rig)))
 
 
 class _PoiRecord:
@@ -569,20 +565,15 @@ def _labels_outside(clicks: Labels, cameras: list[PlaybackCamera], source: Path)
     return [f"{source}: labels outside the image name no marker: {', '.join(outside)}"]
 
 
-class _Deferred(MarkerWriter):
-    """A writer whose :meth:`close` waits for :meth:`finish`: whether the file is kept is
-    decided after the run (an unusable result leaves no file, SPEC section 5)."""
+class _Deferred(MarkerSink):
+    """A writer's frames, its :meth:`close` left to :meth:`finish`: whether the file is kept
+    is decided after the run (an unusable result leaves no file, SPEC section 5)."""
 
     def __init__(self, inner: MarkerWriter) -> None:
-        super().__init__(inner.path, inner.names, inner.rate, inner.units)
         self.inner = inner
-        self.suffix = inner.suffix
 
     def write(self, markers: Markers3D) -> None:
         self.inner.write(markers)
-
-    def close(self) -> None:
-        pass
 
     def abort(self, keep_partial: bool = False) -> None:
         self.inner.abort(keep_partial)
@@ -595,23 +586,19 @@ class _Deferred(MarkerWriter):
             self.inner.abort()
 
 
-class _Collector(MarkerWriter):
+class _Collector(MarkerSink):
     """Keeps every frame in memory (names may grow), for offline steps before writing."""
 
-    def __init__(self, path: str | Path, names: list[str], rate: float, units: str = "mm"
-                 ) -> None:
-        super().__init__(path, names, rate, units)
-        self.frames: list[tuple[int, np.ndarray, np.ndarray]] = []
+    def __init__(self, names: list[str]) -> None:
+        self.names = list(names)
+        self.frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def write(self, markers: Markers3D) -> None:
         if markers.names[: len(self.names)] != self.names:
-            raise ValueError("markers.names differ from the writer's names")
+            raise ValueError("markers.names differ from the names so far")
         self.names = list(markers.names)
         self.frames.append((len(self.names), markers.xyz.copy(), markers.residual.copy(),
                             markers.cameras.copy()))
-
-    def close(self) -> None:
-        pass
 
     def abort(self, keep_partial: bool = False) -> None:
         self.frames = []
@@ -639,12 +626,10 @@ class _Collector(MarkerWriter):
         return out
 
 
-class _ResidualMean(MarkerWriter):
-    """Writes nothing: sums the residuals of the measured samples, for the summary."""
+class _ResidualMean(MarkerSink):
+    """The mean residual (px) of the measured samples, for the summary."""
 
-    def __init__(self, path: str | Path, names: list[str], rate: float, units: str = "mm"
-                 ) -> None:
-        super().__init__(path, names, rate, units)
+    def __init__(self) -> None:
         self.total = 0.0
         self.count = 0
 
@@ -656,12 +641,6 @@ class _ResidualMean(MarkerWriter):
     @property
     def mean(self) -> float:
         return self.total / self.count if self.count else float("nan")
-
-    def close(self) -> None:
-        pass
-
-    def abort(self, keep_partial: bool = False) -> None:
-        pass
 
 
 def _name_from_template(names: list[str], xyz: np.ndarray, residual: np.ndarray,

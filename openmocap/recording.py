@@ -41,7 +41,7 @@ from openmocap.cameras.sync import FrameSync, Group, SyncReport
 from openmocap.controllers import begin_live, end_live
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerSink, MarkerWriter
 from openmocap.types import Frame, Markers3D
 
 log = logging.getLogger(__name__)
@@ -540,15 +540,15 @@ class LiveFeed:
             self.cond.notify_all()
 
 
-class AlignedWriter(MarkerWriter):
-    """Wraps the live pipeline's writer so that its frame ``i`` is the take's frame ``i``:
-    frames the pipeline skipped (:class:`LiveFeed`) are written as missing markers.
+class AlignedWriter(MarkerSink):
+    """Hands the live pipeline's frames to a writer so that its frame ``i`` is the take's
+    frame ``i``: frames the pipeline skipped (:class:`LiveFeed`) are written as missing
+    markers.
 
     :attr:`points` counts the 3D points written; with ``publish_empty=False`` a file
     without any is not published (:meth:`close` aborts the inner writer)."""
 
     def __init__(self, inner: MarkerWriter, feed: LiveFeed, publish_empty: bool = True) -> None:
-        super().__init__(inner.path, inner.names, inner.rate, inner.units)
         self.inner = inner
         self.feed = feed
         self.publish_empty = publish_empty

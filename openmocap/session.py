@@ -44,11 +44,11 @@ from openmocap.cameras.base import Camera
 from openmocap.errors import InputError
 from openmocap.labels.model import MarkerModel, load_model
 from openmocap.labels.names import is_unnamed
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerSink, MarkerWriter
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
-from openmocap.types import CameraView, Frame, Markers3D, POIs
+from openmocap.types import MM_PER_UNIT, CameraView, Frame, Markers3D, POIs
 
 # The capture pipeline (openmocap.core, with numba and scipy) is imported by the worker thread
 # when it starts, so that the window can show before it is loaded.
@@ -56,7 +56,6 @@ if TYPE_CHECKING:
     from openmocap.core import Core
     from openmocap.labels.labels_file import Labels
 
-_MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 KEEP_FRAMES = 64
 """Frames each :class:`LiveCamera` keeps: more than a core's queue holds (32) plus those in hand."""
 PLACEHOLDER = "(unlabelled)"
@@ -179,13 +178,14 @@ class LiveCamera(Camera):
         return (count - 1) / span if span > 0 else 0.0
 
 
-class _Recording(MarkerWriter):
-    """The session's writer during a recording: the core's ``close`` and ``abort`` are
-    ignored until the session finishes the recording itself (it may span segments)."""
+class _Recording(MarkerSink):
+    """The session's recording, frames handed to its writer: the core's ``close`` and
+    ``abort`` are ignored until the session finishes the recording itself (it may span
+    segments)."""
 
     def __init__(self, inner: MarkerWriter) -> None:
-        super().__init__(inner.path, inner.names, inner.rate, inner.units)
         self.inner = inner
+        self.path, self.rate = inner.path, inner.rate
         self.frames = 0
         self.first_index: int | None = None
         self.stopping = False
@@ -757,7 +757,7 @@ class Session:
         if len(rows) < 2:
             return
         names = [markers.names[i] for i in rows]
-        xyz = markers.xyz[rows] * _MM_PER_UNIT.get(self.calibration.units, 1.0)
+        xyz = markers.xyz[rows] * MM_PER_UNIT.get(self.calibration.units, 1.0)
         with self._model_lock:
             self._marker_model.update(names, xyz)
 
@@ -1025,7 +1025,7 @@ class Session:
         model = self.calibration.cameras[c]
         xyz = markers.xyz[used]
         xy = model.project(xyz)
-        depth = model.depth(xyz) * _MM_PER_UNIT.get(self.calibration.units, 1.0)
+        depth = model.depth(xyz) * MM_PER_UNIT.get(self.calibration.units, 1.0)
         tracks = getattr(self.settings, "tracks", None)
         gate_mm = getattr(tracks, "gate_mm", 0.0)
         gates = np.where(depth > 0, model.K[0, 0] * gate_mm / np.maximum(depth, 1e-9), 0.0)

@@ -31,6 +31,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from openmocap.errors import InputError
+from openmocap.reconstruction.rigid import rigid_fit
 from openmocap.skeleton import Joint, Skeleton
 
 MIN_JOINTS = 3
@@ -273,16 +274,12 @@ def _initial(model: _Model, joints: np.ndarray, target: np.ndarray) -> np.ndarra
     """Channel values of the rest pose rigidly fitted (Kabsch) to ``target`` (m, 3)."""
     params = np.zeros(model.n_channels)
     rest, _ = model.pose(params)
-    source = rest[joints]
-    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
-    u, _, vt = np.linalg.svd((target - mu_t).T @ (source - mu_s))
-    d = np.sign(np.linalg.det(u @ vt))
-    rotation = u @ np.diag([1.0, 1.0, d]) @ vt
+    rotation, shift, _ = rigid_fit(rest[joints], target)
     root = int(np.flatnonzero(model.parents < 0)[0])
     joint = model.skeleton.joints[root]
     order = "".join(c[0] for c in joint.channels if c.endswith("rotation"))
     start = model.skeleton.channel_starts[root]
-    params[start:start + 3] = mu_t - rotation @ mu_s
+    params[start:start + 3] = shift
     params[start + 3:start + 6] = Rotation.from_matrix(rotation).as_euler(order, degrees=True)
     return params
 

@@ -15,6 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4}
+"""Millimetres in each length unit a file may use (a calibration's: mm, cm or m)."""
+
 
 @dataclass(frozen=True)
 class Frame:

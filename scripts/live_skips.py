@@ -23,7 +23,7 @@ import numpy as np
 
 from openmocap.cameras.synthetic import synthetic_rig_cameras
 from openmocap.core import Core
-from openmocap.output.base import MarkerWriter
+from openmocap.output.base import MarkerSink
 from openmocap.settings import Settings
 from openmocap.synthetic.take import first_frame_labels
 from openmocap.types import Markers3D
@@ -46,7 +46,7 @@ def skipping(camera, skip: int):  # noqa: ANN001, ANN201 - a SyntheticCamera's g
     return grab_skipping
 
 
-class Score(MarkerWriter):
+class Score(MarkerSink):
     """Scores each frame's markers against the walk's truth (a writer of no file)."""
 
     def __init__(self, core: Core, cameras: list, frames: int) -> None:
@@ -80,12 +80,6 @@ class Score(MarkerWriter):
                   f"{self.wrong / max(self.named, 1):.2%} of those wrong", flush=True)
         if self.written >= self.frames:
             self.core.stop()
-
-    def close(self) -> None:
-        pass
-
-    def abort(self, keep_partial: bool = False) -> None:
-        pass
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -280,3 +280,81 @@ def test_wand_with_wrong_intrinsics_exits_3(takes, tmp_path, capsys):
     err = _unusable(["calibrate", str(takes["wand"]), "--intrinsics", str(wrong), "-o", str(out),
                      "--quiet"], capsys, out)
     assert "reprojects by more than" in err and "intrinsics" in err
+
+
+CALIBRATOR_PLUGIN = '''
+import numpy as np
+
+from openmocap.calibration.base import Calibrator
+from openmocap.calibration.camera import Calibration, CameraModel
+from openmocap.calibration.differential_evolution import DECalibrator, DEParameters
+
+SEEN = []
+
+
+class TwoViews(Calibrator):
+    """A researcher's calibrator: the original's differential evolution, its own settings."""
+
+    def calibrate(self, observations, names, sizes):
+        SEEN.append((np.asarray(observations).shape, list(names), list(sizes)))
+        return DECalibrator(DEParameters(translation_range=2000.0)).calibrate(
+            observations, names, sizes)
+
+
+class Blind(Calibrator):
+    """A calibrator that returns cameras it never looked for: all at the origin, turned."""
+
+    def calibrate(self, observations, names, sizes):
+        K = np.array([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]])
+        return Calibration([CameraModel(n, s, K, np.zeros(5), np.array([0.0, 0.3 * k, 0.0]),
+                                        np.array([0.0, 0.0, 3000.0]))
+                            for k, (n, s) in enumerate(zip(names, sizes))])
+'''
+
+
+@pytest.fixture(scope="module")
+def still(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
+    """Twelve static markers filmed by two cameras 20 degrees apart, labelled."""
+    grid = np.array([[x, y, z] for x in (-700, 0, 700) for y in (-450, 450) for z in (300, 1500)],
+                    dtype=np.float64)
+    markers = grid + np.random.default_rng(0).uniform(-120, 120, grid.shape)
+    motion = Motion(MarkerTable([f"M{i:02d}" for i in range(12)],
+                                np.repeat(markers[None], 10, axis=0), 100.0))
+    take = render_take(tmp_path_factory.mktemp("still") / "still", motion,
+                       calibration=_two_cameras(), clutter=False, occlusion=False)
+    return take, markers
+
+
+def test_a_calibrator_from_outside_the_package(still, tmp_path, capsys):
+    take, markers = still
+    plugin = tmp_path / "lab" / "my_calibrator.py"
+    plugin.parent.mkdir()
+    plugin.write_text(CALIBRATOR_PLUGIN)
+    out = tmp_path / "mine.toml"
+    assert main(["calibrate", str(take), "--method", f"{plugin}:TwoViews", "--labels",
+                 str(take / "labels.toml"), "--average", "10", "-o", str(out)]) == 0
+    assert f"calibration ({plugin}:TwoViews): RMS reprojection error" in capsys.readouterr().err
+    calibration = load_calibration(out)
+    xyz, _, _ = triangulate_pixels(calibration, load_ground_truth(take).pixels[:, 0])
+    i, j = np.triu_indices(12, 1)
+    ratio = np.linalg.norm(xyz[i] - xyz[j], axis=1) / np.linalg.norm(markers[i] - markers[j],
+                                                                      axis=1)
+    assert np.abs(ratio / np.median(ratio) - 1).max() < 0.02
+    # A calibrator's result that does not fit what the cameras saw is not written.
+    bad = tmp_path / "blind.toml"
+    err = _unusable(["calibrate", str(take), "--method", f"{plugin}:Blind", "--labels",
+                     str(take / "labels.toml"), "-o", str(bad)], capsys, bad)
+    assert "reproject" in err.strip().splitlines()[-1] or "behind" in err
+
+
+def test_a_calibrator_plugin_needs_labels_and_a_real_class(still, tmp_path, capsys):
+    take, _ = still
+    out = tmp_path / "x.toml"
+    assert main(["calibrate", str(take), "--method", "nonesuch.cal:Mine", "--labels",
+                 str(take / "labels.toml"), "-o", str(out)]) == 2
+    assert "--method" in capsys.readouterr().err
+    plugin = tmp_path / "cal.py"
+    plugin.write_text(CALIBRATOR_PLUGIN)
+    assert main(["calibrate", str(take), "--method", f"{plugin}:TwoViews", "-o",
+                 str(out)]) == 2
+    assert "--labels" in capsys.readouterr().err and not out.exists()

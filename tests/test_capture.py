@@ -61,6 +61,66 @@ def test_a_synthetic_capture_writes_the_take_its_truth_and_a_live_trc(tmp_path: 
     assert read_trc(tmp_path / "again.trc").n_frames == 40
 
 
+CAMERA_PLUGIN = '''
+import time
+
+import numpy as np
+
+from openmocap.cameras.base import Camera
+from openmocap.types import Frame
+
+
+class DotCamera(Camera):
+    """A researcher's camera: a bright dot crossing a dark image, paced to its rate."""
+
+    def __init__(self, name, rate=None, size=None, epoch=None):
+        self.name, self.rate, self.size = name, rate or 50.0, size or (64, 48)
+        self.epoch, self.index = epoch, 0
+
+    @classmethod
+    def from_source(cls, name, *, rate=None, size=None, epoch=None):
+        return cls(name, rate, size, epoch)
+
+    def open(self):
+        self.epoch = time.perf_counter() if self.epoch is None else self.epoch
+
+    def grab(self):
+        due = self.epoch + self.index / self.rate
+        time.sleep(max(0.0, due - time.perf_counter()))
+        w, h = self.size
+        image = np.zeros((h, w), np.uint8)
+        x = 4 + self.index % (w - 8)
+        image[h // 2 - 1:h // 2 + 2, x - 1:x + 2] = 250
+        frame = Frame(self.name, self.index, due - self.epoch, image)
+        self.index += 1
+        return frame
+'''
+
+
+def test_a_camera_from_outside_the_package_records_a_take(tmp_path: Path) -> None:
+    plugin = tmp_path / "lab" / "dot_camera.py"
+    plugin.parent.mkdir()
+    plugin.write_text(CAMERA_PLUGIN)
+    take = tmp_path / "dots"
+    source = f"{plugin}:DotCamera"
+    assert main(["capture", "--source", source, "--source", source, "--frames", "25",
+                 "--rate", "50", "--size", "80x60", "-o", str(take), "--quiet"]) == 0
+    opened = open_take(take)
+    assert opened.cameras == ["cam0", "cam1"] and opened.n_frames == 25
+    assert opened.rate == 50.0
+    image = cv2.imread(str(take / "cam1" / "frame_000010.png"), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (60, 80) and image[30, 14] == 250 and image[30, 20] == 0
+
+
+def test_an_unknown_camera_plugin_is_one_line_and_status_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["capture", "--source", "nonesuch.cams:Camera", "-o", str(tmp_path / "t"),
+                 "--frames", "5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--source" in err[0] and "nonesuch" in err[0]
+    assert not (tmp_path / "t").exists()
+
+
 def test_an_ffv1_capture_without_the_live_pipeline(tmp_path: Path,
                                                     capsys: pytest.CaptureFixture) -> None:
     take = tmp_path / "video"
@@ -292,7 +352,7 @@ class ListWriter(MarkerWriter):
         self.rows: list[np.ndarray] = []
         self.closed = False
 
-    def write(self, markers: Markers3D) -> None:
+    def write(self, markers: Markers3D, filled: np.ndarray | None = None) -> None:
         self.rows.append(markers.xyz.copy())
 
     def close(self) -> None:

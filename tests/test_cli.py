@@ -92,6 +92,65 @@ def test_detector_from_an_installed_entry_point(small_take: Path, tmp_path: Path
     assert len(log.read_text()) == 4 * 30
 
 
+RECONSTRUCTOR = '''
+import json
+import os
+
+from openmocap.reconstruction.base import Reconstructor
+from openmocap.reconstruction.tracking import TrackingReconstructor
+
+
+class Wrapping(Reconstructor):
+    """A researcher's reconstructor: the tracks one inside, told what the run tells it."""
+
+    def __init__(self, calibration, settings=None):
+        super().__init__(calibration, settings)
+        self.inner = TrackingReconstructor(calibration, settings)
+
+    def start(self, context):
+        super().start(context)
+        with open(os.environ["RECONSTRUCTOR_LOG"], "w") as log:
+            json.dump({"rate": context.rate, "names": context.names,
+                       "cameras": sorted(context.labels)}, log)
+        self.inner.start(context)
+
+    @property
+    def names(self):
+        return self.inner.names
+
+    def reconstruct(self, views):
+        return self.inner.reconstruct(views)
+'''
+
+
+def test_a_reconstructor_from_outside_the_package_is_given_the_labels(
+        small_take: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+
+    from openmocap.labels.labels_file import label_names, read_labels
+    from openmocap.output.trc import read_trc
+
+    plugin = tmp_path / "lab" / "my_reconstructor.py"
+    plugin.parent.mkdir()
+    plugin.write_text(RECONSTRUCTOR)
+    log = tmp_path / "start.json"
+    monkeypatch.setenv("RECONSTRUCTOR_LOG", str(log))
+    ours, theirs = tmp_path / "ours.trc", tmp_path / "theirs.trc"
+    assert main(["process", str(small_take), "-o", str(ours), "--quiet"]) == 0
+    assert main(["process", str(small_take), "-o", str(theirs), "--quiet",
+                 "--reconstructor", f"{plugin}:Wrapping"]) == 0
+    told = json.loads(log.read_text())
+    assert told["rate"] == 100.0 and told["cameras"] == ["cam0", "cam1", "cam2", "cam3"]
+    assert told["names"] == label_names(read_labels(small_take / "labels.toml"))
+    assert len(told["names"]) >= 20
+    # Told the same labels, it names the same markers and finds them where ours does (the
+    # rest may differ: ``process`` backfills the tracks reconstructor's first frames).
+    mine, its = read_trc(ours), read_trc(theirs)
+    n = len(told["names"])
+    assert its.names[:n] == mine.names[:n] == told["names"]
+    np.testing.assert_array_equal(its.xyz[:, :n], mine.xyz[:, :n])
+
+
 def test_unknown_plugin_is_a_clear_error(small_take: Path) -> None:
     status, err = run("process", str(small_take), "--quiet", "--detector", "nonesuch")
     assert status == 2 and "plugins.detector: no detector named 'nonesuch'" in err

@@ -60,7 +60,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("take", type=Path, metavar="WAND_TAKE", help="take folder (SPEC section 1)")
     p.add_argument("-o", "--output", type=Path, default=Path("calibration.toml"),
                    help="calibration file to write (default calibration.toml)")
-    p.add_argument("--method", choices=METHODS, default="wand", help="default wand")
+    p.add_argument("--method", default="wand", metavar="METHOD",
+                   help=f"{', '.join(METHODS)} (default wand), or a calibrator plug-in "
+                        "(module:Class, file.py:Class or an openmocap.calibrators entry "
+                        "point) given the labelled markers as --method de is")
     p.add_argument("--quiet", action="store_true", help="no progress output or report")
     p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--threshold", type=int, default=None, help="detection threshold 0-255")
@@ -118,8 +121,10 @@ def run(args: argparse.Namespace) -> int:
         calibration, report, problems = _run_de(args)
     elif args.method == "chessboard":
         calibration, report = _run_chessboard(args)
-    else:
+    elif args.method == "wand":
         calibration, report, problems = _run_wand(args)
+    else:
+        calibration, report, problems = _run_plugin(args)
     from openmocap.calibration.io import save_calibration
 
     if not args.quiet:
@@ -214,19 +219,12 @@ def _floor(take, calibration, args: argparse.Namespace, detection):  # noqa: ANN
 def _run_de(args: argparse.Namespace):
     from openmocap.calibration.check import de_problems
     from openmocap.calibration.differential_evolution import DEParameters, calibrate_two_cameras
-    from openmocap.calibration.floor import mean_image, static_blobs
-    from openmocap.labels.labels_file import bind_labels, read_labels
 
     if args.floor is not None:
         raise InputError("--floor", "needs a metric calibration (--method wand)")
-    if args.labels is None:
-        raise InputError("--labels", "--method de needs labels.toml naming markers in two "
-                         "cameras")
-    if args.average < 1:
-        raise InputError("--average", f"must be at least 1, got {args.average}")
-    labels = read_labels(args.labels)
-    take = _open(args.take)
-    cameras = [name for name in take.cameras if labels.get(name)]
+    take = _open(args.take) if args.labels is not None else None
+    labels, cameras = _labelled_cameras(
+        args, take, "--method de needs labels.toml naming markers in two cameras")
     if len(cameras) != 2:
         raise InputError(args.labels, f"differential evolution calibrates two cameras; the "
                          f"labels name {len(cameras)} of the take's ({', '.join(cameras)})")
@@ -237,6 +235,40 @@ def _run_de(args: argparse.Namespace):
         max_focal_px=args.max_focal, seed=args.seed,
     )
     parameters.check()
+    sizes, names, pixels = _labelled_points(args, take, labels, cameras)
+    both = np.isfinite(pixels).all(axis=(0, 2))
+    p1, p2 = pixels[0, both], pixels[1, both]
+    with _Bar(args.quiet, "differential evolution", "%", total=100) as bar:
+        calibration, report = calibrate_two_cameras(p1, p2, (sizes[0], sizes[1]),
+                                                    (cameras[0], cameras[1]), parameters,
+                                                    bar.fraction)
+    report.notes.append(f"{len(p1)} markers labelled in both cameras")
+    problems = de_problems(calibration, report, p1, p2, parameters, _max_residual_px(args))
+    return calibration, report, problems
+
+
+def _labelled_cameras(args: argparse.Namespace, take, needs: str  # noqa: ANN001 - a Take
+                      ) -> tuple[dict, list[str]]:
+    """``--labels`` (``needs`` says why it must be given) and the take's cameras it labels."""
+    from openmocap.labels.labels_file import read_labels
+
+    if args.labels is None:
+        raise InputError("--labels", needs)
+    if args.average < 1:
+        raise InputError("--average", f"must be at least 1, got {args.average}")
+    labels = read_labels(args.labels)
+    return labels, [name for name in take.cameras if labels.get(name)]
+
+
+def _labelled_points(args: argparse.Namespace, take, labels: dict,  # noqa: ANN001 - a Take
+                     cameras: list[str]
+                     ) -> tuple[list[tuple[int, int]], list[str], np.ndarray]:
+    """The static markers ``labels`` names, found in the mean image of each of ``cameras``
+    (``--average`` frames): the cameras' sizes, the labels (in the order the cameras name
+    them) and (C, N, 2) px, NaN where a camera did not find one."""
+    from openmocap.calibration.floor import mean_image, static_blobs
+    from openmocap.labels.labels_file import bind_labels
+
     detection = _detection(args)
     points, sizes = [], []
     for name in cameras:
@@ -245,15 +277,66 @@ def _run_de(args: argparse.Namespace):
         bound = bind_labels(labels[name], blobs, max_distance=10.0)
         points.append({label: blobs[i] for label, i in bound.items()})
         sizes.append((mean.shape[1], mean.shape[0]))
-    common = [label for label in points[0] if label in points[1]]
-    p1 = np.array([points[0][n] for n in common]).reshape(-1, 2)
-    p2 = np.array([points[1][n] for n in common]).reshape(-1, 2)
-    with _Bar(args.quiet, "differential evolution", "%", total=100) as bar:
-        calibration, report = calibrate_two_cameras(p1, p2, (sizes[0], sizes[1]),
-                                                    (cameras[0], cameras[1]), parameters,
-                                                    bar.fraction)
-    report.notes.append(f"{len(common)} markers labelled in both cameras")
-    problems = de_problems(calibration, report, p1, p2, parameters, _max_residual_px(args))
+    names = list(dict.fromkeys(label for found in points for label in found))
+    pixels = np.full((len(cameras), len(names), 2), np.nan)
+    for c, found in enumerate(points):
+        for n, label in enumerate(names):
+            if label in found:
+                pixels[c, n] = found[label]
+    return sizes, names, pixels
+
+
+def _run_plugin(args: argparse.Namespace):
+    """A researcher's :class:`~openmocap.calibration.base.Calibrator`, given the labelled
+    markers of every labelled camera; its result checked as the others are."""
+    import time
+
+    from openmocap.calibration.check import in_front_problem, loader_problem, rms_limit_px
+    from openmocap.calibration.report import CalibrationReport, camera_report
+    from openmocap.plugins import load_class
+    from openmocap.reconstruction.triangulation import triangulate_pixels
+
+    calibrator_class = load_class("calibrator", args.method, "--method")
+    if args.floor is not None:
+        raise InputError("--floor", "is for --method wand")
+    take = _open(args.take) if args.labels is not None else None
+    labels, cameras = _labelled_cameras(args, take, f"--method {args.method} needs labels.toml "
+                                        "naming markers in two cameras or more")
+    sizes, names, pixels = _labelled_points(args, take, labels, cameras)
+    seen = np.isfinite(pixels).all(axis=2)
+    if len(cameras) < 2 or (seen.sum(axis=0) >= 2).sum() < 6:
+        raise InputError(args.labels, f"--method {args.method} needs 6 or more markers "
+                         f"labelled in two cameras or more; found {(seen.sum(axis=0) >= 2).sum()}"
+                         f" in {len(cameras)} camera(s)")
+    began = time.perf_counter()
+    calibration = calibrator_class().calibrate(pixels, cameras, sizes)
+    seconds = time.perf_counter() - began
+    problem = loader_problem(calibration)
+    if problem is None and calibration.names != cameras:
+        problem = (f"the calibrator returned cameras {calibration.names}, not the labelled "
+                   f"{cameras}")
+    if problem is not None:
+        report = CalibrationReport(args.method, [], float("nan"), seconds)
+        return calibration, report, [problem]
+    xyz, _, used = triangulate_pixels(calibration, pixels)
+    reports, errors = [], []
+    for c, cam in enumerate(calibration.cameras):
+        mine = used[:, c]
+        error = np.linalg.norm(cam.project(xyz[mine]) - pixels[c, mine], axis=1)
+        reports.append(camera_report(cam.name, sizes[c], pixels[c, mine], error,
+                                     int(mine.sum()), int(seen[c].sum() - mine.sum())))
+        errors.append(error)
+    every = np.concatenate(errors)
+    rms = float(np.sqrt(np.mean(every**2))) if len(every) else float("nan")
+    report = CalibrationReport(args.method, reports, rms, seconds,
+                               notes=[f"{len(names)} markers labelled"])
+    problems = []
+    if (problem := in_front_problem(calibration, xyz, used.T)) is not None:
+        problems.append(problem)
+    limit = rms_limit_px(_max_residual_px(args))
+    if not rms <= limit:
+        problems.append(f"the labelled markers reproject {rms:.2f} px RMS from where they were "
+                        f"seen (more than {limit:g} px)")
     return calibration, report, problems
 
 

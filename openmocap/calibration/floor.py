@@ -29,6 +29,7 @@ import numpy as np
 from openmocap.calibration.camera import Calibration, CameraModel
 from openmocap.calibration.wand import pad_pois
 from openmocap.errors import InputError
+from openmocap.reconstruction.rigid import rigid_fit
 from openmocap.reconstruction.triangulation import (
     CameraArrays,
     project_points,
@@ -290,10 +291,7 @@ def floor_from_markers(markers: np.ndarray, arms: tuple[float, float, float],
                          "upside down?)")
     model = np.array([[0.0, 0.0, marker_radius], [long_arm, 0.0, marker_radius],
                       [0.0, short_arm, marker_radius]])
-    a, b = model - model.mean(axis=0), markers - markers.mean(axis=0)
-    U, _, Vt = np.linalg.svd(b.T @ a)
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt  # floor -> world
-    origin = markers.mean(axis=0) - R @ model.mean(axis=0)
+    R, origin, _ = rigid_fit(model, markers)  # floor -> world
     return Floor(markers, R.T, origin, arms)
 
 

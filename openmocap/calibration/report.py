@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from openmocap.output.atomic import write_atomic
+from openmocap.reconstruction.rigid import rigid_fit
 
 Progress = Callable[[float], bool]
 """``progress(fraction_done) -> cancel``."""
@@ -228,13 +229,10 @@ def similarity_transform(source: np.ndarray, target: np.ndarray
     (Umeyama 1991); returns ``(s, R, t)``."""
     source = np.asarray(source, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
+    R, _, _ = rigid_fit(source, target)  # the rotation does not depend on the scale
     mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
     a, b = source - mu_s, target - mu_t
-    U, sigma, Vt = np.linalg.svd(b.T @ a / len(a))
-    E = np.eye(3)
-    E[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ E @ Vt
-    s = float((sigma * np.diag(E)).sum() / ((a**2).sum() / len(a)))
+    s = float(np.einsum("ij,ni,nj->", R, b, a) / (a**2).sum())  # trace(R^T b^T a) / |a|^2
     return s, R, mu_t - s * R @ mu_s
 
 

@@ -22,6 +22,17 @@ class Camera(ABC):
     """Frames come in real time. False for a source read as fast as it decodes (a take):
     its video thread then reads a few frames ahead and detects them in one call."""
 
+    @classmethod
+    def from_source(cls, name: str, *, rate: float | None = None,
+                    size: tuple[int, int] | None = None, epoch: float | None = None
+                    ) -> Camera:
+        """A camera of this class for ``openmocap capture --source module:Class``, named
+        ``name``, at the ``rate`` (Hz) and ``size`` ((width, height) px) asked for (None: its
+        own), its frames' timestamps counted from ``epoch`` (a ``time.perf_counter()`` value
+        the rig shares; None: from its first frame). The default calls
+        ``cls(name=name, rate=rate, size=size)``; the capture then opens it."""
+        return cls(name=name, rate=rate, size=size)
+
     def open(self) -> None:  # noqa: B027 - optional hook
         """Acquire the device or file."""
 

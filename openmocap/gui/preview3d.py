@@ -13,8 +13,8 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from openmocap.calibration.camera import Calibration
 from openmocap.session import Snapshot
+from openmocap.types import MM_PER_UNIT
 
-MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 FRUSTUM_MM = 400.0
 """Depth of the drawn camera frusta, mm."""
 MARKER_COLOUR = (0.35, 1.0, 0.45, 1.0)

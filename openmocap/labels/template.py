@@ -288,16 +288,6 @@ def _pairwise_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2))
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Proper rotation and shift taking ``src`` onto ``dst`` (both (k, 3)) best."""
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
-    H = (src - ms).T @ (dst - md)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    return R, md - R @ ms
-
-
 # --- a whole take ----------------------------------------------------------------------------
 
 

@@ -15,12 +15,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from openmocap.errors import InputError
-from openmocap.types import MarkerTable
+from openmocap.types import MM_PER_UNIT, MarkerTable
 
 if TYPE_CHECKING:
     from openmocap.labels.bvh import BVH
 
-UNIT_MM = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4}
 """Millimetres per unit, for the unit names C3D and TRC files use."""
 
 DEFAULT_MOTION = "cmu_131_01_walk.bvh"
@@ -162,12 +161,12 @@ def to_millimetres(table: MarkerTable, where: str | Path, scale: float | None) -
     """
     if scale is None:
         unit = str(table.units).strip().lower()
-        if unit not in UNIT_MM:
+        if unit not in MM_PER_UNIT:
             raise InputError(
-                where, f"unknown units {table.units!r} (known: {', '.join(UNIT_MM)}); "
+                where, f"unknown units {table.units!r} (known: {', '.join(MM_PER_UNIT)}); "
                 "give a scale in mm per unit"
             )
-        scale = UNIT_MM[unit]
+        scale = MM_PER_UNIT[unit]
     with np.errstate(over="ignore"):
         xyz = np.asarray(table.xyz, dtype=np.float64) * scale
     if np.isinf(xyz).any():

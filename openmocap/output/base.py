@@ -44,16 +44,36 @@ def publish_partial(path: Path, partial: Path, publish: Callable[[], None]) -> N
     partial.unlink(missing_ok=True)
 
 
-class MarkerWriter(ABC):
-    """Writes reconstructed markers frame by frame.
+class MarkerSink(ABC):
+    """Receives each frame's markers as a run makes them: a preview, a streamer, a
+    collector of the take for a step after the run. A sink that writes a file is a
+    :class:`MarkerWriter`."""
+
+    @abstractmethod
+    def write(self, markers: Markers3D) -> None:
+        """One frame's markers (names may grow from frame to frame, never change)."""
+
+    def close(self) -> None:  # noqa: B027 - nothing to finish, by default
+        """The run ended: every frame was handed over."""
+
+    def abort(self, keep_partial: bool = False) -> None:  # noqa: B027 - as close
+        """The run failed or was stopped (see :meth:`MarkerWriter.abort`)."""
+
+
+class MarkerWriter(MarkerSink):
+    """Writes reconstructed markers to a file, frame by frame.
 
     The contract: :meth:`write` hands the frame to the operating system
     before it returns (a crash of the program keeps every frame written so
     far, in a partial file beside ``path``), and the file appears under
-    ``path`` only on :meth:`close`, complete.
+    ``path`` only on :meth:`close`, complete. ``write`` is told which samples are gap
+    fills (a format with no place for the flag ignores it); a format that needs the
+    subject's skeleton (BVH) says so with ``needs_skeleton`` and takes it as
+    ``skeleton=`` when constructed.
     """
 
     suffix = ""
+    needs_skeleton = False
 
     def __init__(self, path: str | Path, names: list[str], rate: float, units: str = "mm") -> None:
         self.path = Path(path)
@@ -62,8 +82,9 @@ class MarkerWriter(ABC):
         self.units = units
 
     @abstractmethod
-    def write(self, markers: Markers3D) -> None:
-        """Append one frame (``markers.names`` equals ``self.names``)."""
+    def write(self, markers: Markers3D, filled: np.ndarray | None = None) -> None:
+        """Append one frame (``markers.names`` equals ``self.names``, or extends them);
+        ``filled`` (m,) bool: the samples that are gap fills, not measured (None: none)."""
 
     @abstractmethod
     def close(self) -> None:

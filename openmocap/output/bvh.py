@@ -42,6 +42,7 @@ class BVHWriter(SpooledWriter):
     """
 
     suffix = ".bvh"
+    needs_skeleton = True
 
     def __init__(
         self,

@@ -218,7 +218,8 @@ class TRCWriter(PartialFileWriter):
             self.abort()
             raise InputError(self.path, write_problem(err)) from None
 
-    def write(self, markers: Markers3D) -> None:
+    def write(self, markers: Markers3D, filled: np.ndarray | None = None) -> None:
+        """Append one frame (TRC has no place for ``filled``: the sidecar lists them)."""
         if markers.names != self.names:
             if markers.names[: len(self.names)] != self.names:
                 raise ValueError("markers.names differ from the writer's names")

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from openmocap.reconstruction.rigid import rigid_fit
+
 METHODS = ("rigid", "pattern", "spline")
 
 
@@ -166,16 +168,8 @@ def _rigid_fill(xyz: np.ndarray, m: int, donors: np.ndarray, before: int, after:
 def _carry(ref: np.ndarray, now: np.ndarray, point: np.ndarray) -> np.ndarray:
     """Move ``point`` (3,) by the rigid motion taking donors ``ref`` (k, 3) to each frame's
     ``now`` (L, k, 3): (L, 3)."""
-    mr = ref.mean(axis=0)
-    mn = now.mean(axis=1)  # (L, 3)
-    H = np.einsum("ki,lkj->lij", ref - mr, now - mn[:, None, :])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("lji,lkj->lik", Vt, U)))
-    D = np.zeros((len(now), 3, 3))
-    D[:, 0, 0] = D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = np.einsum("lji,ljk,lmk->lim", Vt, D, U)  # V diag(1, 1, d) U^T
-    return np.einsum("lij,j->li", R, point - mr) + mn
+    R, t, _ = rigid_fit(np.broadcast_to(ref, now.shape), now)
+    return np.einsum("lij,j->li", R, point) + t
 
 
 def _pattern_fill(xyz: np.ndarray, m: int, donor: int, before: int, after: int) -> np.ndarray:

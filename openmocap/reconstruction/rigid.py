@@ -1,7 +1,8 @@
 """The best rigid motion between two sets of corresponding points (Kabsch/Umeyama, no scale).
 
-One implementation for the project: a marker-set template's handedness, the naming's check
-that a marker sits where its segment puts it, and rigid bodies.
+One implementation for the project: the naming's check that a marker sits where its segment
+puts it, rigid gap filling, the floor's frame from an L-frame, the first pose of the skeleton
+fit, and the comparison of a calibration with the truth.
 """
 
 from __future__ import annotations

@@ -39,6 +39,9 @@ class Chunk:
     gives them (frames from 0, columns, positions, residuals, cameras, the frame each track
     got its column)."""
 
+    cameras: np.ndarray | None = None
+    """(F, n, C) bool, the cameras that saw each sample (None: not known)."""
+
     @property
     def stop(self) -> int:
         return self.start + len(self.xyz)
@@ -71,6 +74,8 @@ class Stitched:
     residual: np.ndarray
     """(F, n)."""
     seams: list[Seam] = field(default_factory=list)
+    cameras: np.ndarray | None = None
+    """(F, n, C) bool, when every chunk has its own (:attr:`Chunk.cameras`)."""
 
 
 def chunk_ranges(n_frames: int, n_chunks: int, overlap: int, settle: int = 0
@@ -144,24 +149,31 @@ def stitch(chunks: list[Chunk], reserved: list[str] | tuple[str, ...] = ()) -> S
     n_frames = chunks[-1].stop - first.start
     xyz = np.full((n_frames, len(names), 3), np.nan)
     residual = np.full((n_frames, len(names)), np.nan)
+    known = all(c.cameras is not None for c in chunks)
+    cameras = np.zeros((n_frames, len(names), first.cameras.shape[2]), bool) if known else None
     for chunk, mapping, own in zip(chunks, maps, owned, strict=True):
         rows = slice(own - first.start, chunk.stop - first.start)
         keep = mapping >= 0
         xyz[rows, mapping[keep]] = chunk.xyz[own - chunk.start:, keep]
         residual[rows, mapping[keep]] = chunk.residual[own - chunk.start:, keep]
+        if cameras is not None:
+            cameras[rows, mapping[keep]] = chunk.cameras[own - chunk.start:, keep]
     for chunk, mapping, own in zip(chunks, maps, owned, strict=True):
         if chunk.fill is None:
             continue
-        f, c, points, res, _, confirmed = chunk.fill
+        f, c, points, res, seen, confirmed = chunk.fill
         at = f + chunk.start - first.start
         # A track's samples belong to the chunk it got its column in (within the frames the
         # chunk gives): the same event as in the whole take.
         take = (confirmed + chunk.start >= own) & (mapping[c] >= 0)
-        at, col, points, res = at[take], mapping[c[take]], points[take], res[take]
+        at, col, points, res, seen = (at[take], mapping[c[take]], points[take], res[take],
+                                      seen[take])
         empty = ~np.isfinite(xyz[at, col]).all(axis=1)
         xyz[at[empty], col[empty]] = points[empty]
         residual[at[empty], col[empty]] = res[empty]
-    return Stitched(names, xyz, residual, seams)
+        if cameras is not None and seen.shape[1] == cameras.shape[2]:
+            cameras[at[empty], col[empty]] = seen[empty]
+    return Stitched(names, xyz, residual, seams, cameras)
 
 
 def _match(prev: Chunk, prev_map: np.ndarray, cur: Chunk, own: int

@@ -34,14 +34,13 @@ from openmocap.calibration.camera import Calibration
 from openmocap.errors import InputError
 from openmocap.labels.labels_file import bind_labels
 from openmocap.labels.names import is_unnamed
-from openmocap.reconstruction.base import Reconstructor
+from openmocap.reconstruction.base import Reconstructor, RunContext
 from openmocap.reconstruction.correspondence import Correspondence, Points3D
 from openmocap.settings import ReconstructionSettings, TracksSettings
 from openmocap.tracking.tracks3d import TrackFrame, Tracks3D
 from openmocap.tracking.tracks3d_kernels import scatter_columns
-from openmocap.types import CameraView, Markers3D
+from openmocap.types import MM_PER_UNIT, CameraView, Markers3D
 
-MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 CHECK_FRAMES = 30
 MIN_MATCHED = 0.25
 """Of the POIs of the first ``CHECK_FRAMES`` frames (when there are at least four a camera),
@@ -122,28 +121,32 @@ class TrackingReconstructor(Reconstructor):
         self._columns_seen = 0  # of tracks.columns, looked at for a label (a namer to start)
         self._last_index: int | None = None  # the last frame's take index
 
-    def start(
-        self,
-        rate: float,
-        parameters: TracksSettings | None = None,
-        names: list[str] | None = None,
-        clicks: dict[str, dict[str, tuple[float, float]]] | None = None,
-        bind_px: float = 8.0,
-        calibration_source: str = "calibration",
-        first_frame: int = 0,
-    ) -> None:
-        """Set the frame rate, the tracker's parameters, the label columns (in order), the
-        first frame's clicks (camera -> label -> (x, y) px), how far from a click its POI
-        may be (px), the calibration's file name (for the error a calibration that
-        does not fit gives) and the take's index of the first frame to come (a time
-        chunk's)."""
+    def start(self, context: RunContext) -> None:
+        """The frame rate, the tracker's parameters (``settings.tracks``), the label columns
+        (in order), the first frame's clicks and how far from a click its POI may be (the
+        2D tracking gate at the image size), the calibration's file name (for the error a
+        calibration that does not fit gives), the take's index of the first frame to come,
+        the marker model and whether to name online (see :class:`RunContext`)."""
+        super().start(context)
+        self.name_online = context.name_online
+        self.keep_tentative = context.keep_tentative
+        if context.marker_model is not None:
+            self.marker_model = context.marker_model
+        width, height = context.image_size
+        self._begin(context.rate, context.settings.tracks, context.names, context.labels,
+                    context.settings.tracking.gate_px(width, height),
+                    context.calibration_source, context.first_frame)
+
+    def _begin(self, rate: float, parameters: TracksSettings, names: list[str],
+               clicks: dict[str, dict[str, tuple[float, float]]], bind_px: float,
+               calibration_source: str, first_frame: int) -> None:
         self.rate = float(rate)
         self.calibration_source = calibration_source
-        self.parameters = parameters or TracksSettings()
+        self.parameters = parameters
         self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit, first_frame)
         self.tracks.recycle = self.name_online  # live: the columns stay bounded
-        self.tracks.reserve(list(names or []))
-        self.clicks = dict(clicks or {})
+        self.tracks.reserve(list(names))
+        self.clicks = dict(clicks)
         self.bind_px = bind_px
         self.merge_ratio = self.parameters.merge_ratio
         self.namer = None
@@ -151,7 +154,7 @@ class TrackingReconstructor(Reconstructor):
         self._columns_seen = 0
         self._last_index = None
         if self.name_online and (names or self.marker_model is not None):
-            self._start_namer(list(names or []))
+            self._start_namer(list(names))
 
     @property
     def names(self) -> list[str]:
@@ -291,7 +294,8 @@ class TrackingReconstructor(Reconstructor):
 
     def _start_from(self, views: list[CameraView]) -> None:
         """No :meth:`start`: a take's default rate (SPEC section 1), nothing labelled."""
-        self.start(100.0)
+        self.start(RunContext(100.0, name_online=self.name_online,
+                              keep_tentative=self.keep_tentative))
 
     # --- labels -----------------------------------------------------------------------------
 
