@@ -63,7 +63,7 @@ def test_pair_statistics_are_the_reference_ones(seed: int, frames: int, k: int,
     rng = np.random.default_rng(seed)
     for a in range(k):
         rows = seen[:, a] & (rng.random(frames) < 0.7)
-        n, med, spread, low, high, moved, travel = pair_row(xyz, seen, a, rows)
+        n, med, spread, low, high, moved, travel = pair_row(xyz, a, rows)
         want = reference(xyz[rows])
         for got, expected in zip((n, med, spread, low, high, moved), want, strict=False):
             np.testing.assert_allclose(got, expected[a], rtol=0, atol=1e-9)

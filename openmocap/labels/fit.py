@@ -204,17 +204,16 @@ def robust_statistics(xyz: np.ndarray, max_frames: int = 1500) -> tuple[np.ndarr
     return n, med, spread, low, high, moved, travel
 
 
-def pair_row(x: np.ndarray, seen: np.ndarray, a: int, rows: np.ndarray
-             ) -> tuple[np.ndarray, ...]:
+def pair_row(x: np.ndarray, a: int, rows: np.ndarray) -> tuple[np.ndarray, ...]:
     """:func:`robust_statistics` of marker ``a`` with every marker, over frames ``rows``
-    (F,) bool of ``x`` (F, K, 3) mm, ``seen`` (F, K): (n, median, spread, low, high, turned,
-    travel), each (K,); ``travel`` is how far ``a`` travelled (not the lesser of the two)."""
+    (F,) bool of ``x`` (F, K, 3) mm: (n, median, spread, low, high, turned, travel), each
+    (K,); ``travel`` is how far ``a`` travelled (not the lesser of the two)."""
     K = x.shape[1]
     n = np.zeros(K, np.int64)
     med, spread = np.full(K, np.nan), np.full(K, np.nan)
     low, high = np.full(K, np.nan), np.full(K, np.nan)
     moved, travel = np.zeros(K), np.zeros(K)
-    sr = seen[rows]
+    sr = np.isfinite(x[rows]).all(axis=2)
     n = (sr & sr[:, a:a + 1]).sum(axis=0)
     has = n > 0
     has[a] = False

@@ -256,7 +256,7 @@ def name_table(
                     continue
                 rows = seen[:, fr.name].copy()
                 rows[-(-fr.start // step):-(-fr.stop // step)] = False
-                row = pair_row(Ps, seen, fr.name, rows)
+                row = pair_row(Ps, fr.name, rows)  # Ps as it is now (names come and go)
                 without = tuple(np.array(s_) for s_ in stats)
                 for full, part in zip(without, row, strict=True):
                     full[fr.name] = part
