@@ -222,9 +222,8 @@ def _run_de(args: argparse.Namespace):
 
     if args.floor is not None:
         raise InputError("--floor", "needs a metric calibration (--method wand)")
-    take = _open(args.take) if args.labels is not None else None
-    labels, cameras = _labelled_cameras(
-        args, take, "--method de needs labels.toml naming markers in two cameras")
+    take, labels, cameras = _labelled_cameras(
+        args, "--method de needs labels.toml naming markers in two cameras")
     if len(cameras) != 2:
         raise InputError(args.labels, f"differential evolution calibrates two cameras; the "
                          f"labels name {len(cameras)} of the take's ({', '.join(cameras)})")
@@ -247,17 +246,18 @@ def _run_de(args: argparse.Namespace):
     return calibration, report, problems
 
 
-def _labelled_cameras(args: argparse.Namespace, take, needs: str  # noqa: ANN001 - a Take
-                      ) -> tuple[dict, list[str]]:
-    """``--labels`` (``needs`` says why it must be given) and the take's cameras it labels."""
+def _labelled_cameras(args: argparse.Namespace, needs: str):  # -> (Take, labels, cameras)
+    """The take, ``--labels`` (``needs`` says why it must be given) and the take's cameras it
+    labels."""
     from openmocap.labels.labels_file import read_labels
 
     if args.labels is None:
         raise InputError("--labels", needs)
+    take = _open(args.take)
     if args.average < 1:
         raise InputError("--average", f"must be at least 1, got {args.average}")
     labels = read_labels(args.labels)
-    return labels, [name for name in take.cameras if labels.get(name)]
+    return take, labels, [name for name in take.cameras if labels.get(name)]
 
 
 def _labelled_points(args: argparse.Namespace, take, labels: dict,  # noqa: ANN001 - a Take
@@ -299,15 +299,15 @@ def _run_plugin(args: argparse.Namespace):
     calibrator_class = load_class("calibrator", args.method, "--method")
     if args.floor is not None:
         raise InputError("--floor", "is for --method wand")
-    take = _open(args.take) if args.labels is not None else None
-    labels, cameras = _labelled_cameras(args, take, f"--method {args.method} needs labels.toml "
-                                        "naming markers in two cameras or more")
+    take, labels, cameras = _labelled_cameras(args, f"--method {args.method} needs "
+                                              "labels.toml naming markers in two cameras or more")
     sizes, names, pixels = _labelled_points(args, take, labels, cameras)
     seen = np.isfinite(pixels).all(axis=2)
-    if len(cameras) < 2 or (seen.sum(axis=0) >= 2).sum() < 6:
+    shared = int((seen.sum(axis=0) >= 2).sum())
+    if len(cameras) < 2 or shared < 6:
         raise InputError(args.labels, f"--method {args.method} needs 6 or more markers "
-                         f"labelled in two cameras or more; found {(seen.sum(axis=0) >= 2).sum()}"
-                         f" in {len(cameras)} camera(s)")
+                         f"labelled in two cameras or more; found {shared} in {len(cameras)} "
+                         "camera(s)")
     began = time.perf_counter()
     calibration = calibrator_class().calibrate(pixels, cameras, sizes)
     seconds = time.perf_counter() - began

@@ -209,7 +209,6 @@ def pair_row(x: np.ndarray, a: int, rows: np.ndarray) -> tuple[np.ndarray, ...]:
     (F,) bool of ``x`` (F, K, 3) mm: (n, median, spread, low, high, turned, travel), each
     (K,); ``travel`` is how far ``a`` travelled (not the lesser of the two)."""
     K = x.shape[1]
-    n = np.zeros(K, np.int64)
     med, spread = np.full(K, np.nan), np.full(K, np.nan)
     low, high = np.full(K, np.nan), np.full(K, np.nan)
     moved, travel = np.zeros(K), np.zeros(K)

@@ -20,8 +20,6 @@ from openmocap.types import MM_PER_UNIT, MarkerTable
 if TYPE_CHECKING:
     from openmocap.labels.bvh import BVH
 
-"""Millimetres per unit, for the unit names C3D and TRC files use."""
-
 DEFAULT_MOTION = "cmu_131_01_walk.bvh"
 """The packaged motion (in ``openmocap/synthetic/data``), see its README."""
 

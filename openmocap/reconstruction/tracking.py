@@ -132,29 +132,23 @@ class TrackingReconstructor(Reconstructor):
         self.keep_tentative = context.keep_tentative
         if context.marker_model is not None:
             self.marker_model = context.marker_model
-        width, height = context.image_size
-        self._begin(context.rate, context.settings.tracks, context.names, context.labels,
-                    context.settings.tracking.gate_px(width, height),
-                    context.calibration_source, context.first_frame)
-
-    def _begin(self, rate: float, parameters: TracksSettings, names: list[str],
-               clicks: dict[str, dict[str, tuple[float, float]]], bind_px: float,
-               calibration_source: str, first_frame: int) -> None:
-        self.rate = float(rate)
-        self.calibration_source = calibration_source
-        self.parameters = parameters
-        self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit, first_frame)
+        names = list(context.names)
+        self.rate = float(context.rate)
+        self.calibration_source = context.calibration_source
+        self.parameters = context.settings.tracks
+        self.tracks = Tracks3D(1.0 / self.rate, self.parameters, self.mm_per_unit,
+                               context.first_frame)
         self.tracks.recycle = self.name_online  # live: the columns stay bounded
-        self.tracks.reserve(list(names))
-        self.clicks = dict(clicks)
-        self.bind_px = bind_px
+        self.tracks.reserve(names)
+        self.clicks = dict(context.labels)
+        self.bind_px = context.settings.tracking.gate_px(*context.image_size)
         self.merge_ratio = self.parameters.merge_ratio
         self.namer = None
         self._log = []
         self._columns_seen = 0
         self._last_index = None
         if self.name_online and (names or self.marker_model is not None):
-            self._start_namer(list(names))
+            self._start_namer(names)
 
     @property
     def names(self) -> list[str]:

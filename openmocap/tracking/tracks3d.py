@@ -250,10 +250,9 @@ class Tracks3D:
     def unlabel(self, track_ids: np.ndarray) -> None:
         """Take tracks ``track_ids`` off their columns (a name found wrong): each gets a
         fresh unnamed one, and its old column is free for the marker it belongs to."""
-        for tid in np.asarray(track_ids).tolist():
-            row = np.flatnonzero(self.id == tid)
-            if len(row):
-                self._give_column(int(row[0]))
+        for row in self.rows(track_ids).tolist():
+            if row >= 0:
+                self._give_column(row)
 
     def _give_column(self, row: int) -> int:
         column = self._new_column()
