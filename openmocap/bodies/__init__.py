@@ -1,0 +1,1 @@
+"""Rigid bodies: definitions, discovery in a take, identification and per-frame poses."""
