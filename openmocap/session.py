@@ -39,6 +39,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from openmocap.bodies.live import LiveBodies
+from openmocap.bodies.model import BodyPoses, RigidBody
 from openmocap.calibration.camera import Calibration
 from openmocap.cameras.base import Camera
 from openmocap.errors import InputError
@@ -246,7 +248,8 @@ class CameraState:
 
 @dataclass
 class Snapshot:
-    """The newest processed frame, for a preview (frames may be skipped between two)."""
+    """The newest processed frame, for a preview (frames may be skipped between two);
+    ``bodies``: the rigid bodies' newest poses (None with no body defined)."""
 
     index: int
     cameras: list[CameraState]
@@ -254,6 +257,7 @@ class Snapshot:
     bones: list[tuple[int, int]]
     paused: bool
     recording: RecordingStatus | None
+    bodies: BodyPoses | None = None
 
 
 class Job:
@@ -439,6 +443,7 @@ class Session:
         self._marker_model = MarkerModel([])
         self._model_source = "learned live"
         self._learn_count = 0
+        self.bodies = LiveBodies(MM_PER_UNIT.get(calibration.units, 1.0), self.rate, self._say)
         if labels:
             self._set_labels(labels)
 
@@ -762,6 +767,60 @@ class Session:
             self._marker_model.update(names, xyz)
 
     # ----------------------------------------------------------------------------------------
+    # Rigid bodies (the definitions and their poses: :attr:`bodies`, a LiveBodies)
+
+    def select_marker(self, camera: str, xy: tuple[float, float], radius: float = PICK_PX
+                      ) -> tuple[str, bool] | None:
+        """Select (or unselect) the 3D marker whose projection in ``camera`` is nearest ``xy``
+        (px, in the shown frame), within ``radius`` px: (its name, now selected), or None."""
+        snap = self.snapshot(images=False, cameras=[])
+        if snap is None or snap.markers is None:
+            return None
+        names, where, _, _ = self._projected(camera, snap.markers)
+        if not names:
+            return None
+        distance = np.linalg.norm(where - np.asarray(xy, np.float64), axis=1)
+        row = int(np.argmin(distance))
+        if distance[row] > radius:
+            return None
+        return names[row], self.bodies.toggle(names[row])
+
+    def select_marker_named(self, name: str) -> bool:
+        """Select (or unselect) marker ``name`` (the 3D view's pick); True when now selected."""
+        return self.bodies.toggle(name)
+
+    def selection_in(self, camera: str) -> np.ndarray:
+        """(k, 2) px: where the selected markers of the shown frame project in ``camera``."""
+        selected = set(self.bodies.selected)
+        snap = self.snapshot(images=False, cameras=[]) if selected else None
+        if snap is None or snap.markers is None:
+            return np.empty((0, 2))
+        names, where, _, _ = self._projected(camera, snap.markers)
+        return where[[n in selected for n in names]].reshape(-1, 2)
+
+    def create_body(self, name: str | None = None) -> RigidBody:
+        """A rigid body from the selected markers where the shown frame has them (see
+        :meth:`~openmocap.bodies.live.LiveBodies.create`); poses from the next frame."""
+        snap = self.snapshot(images=False, cameras=[])
+        self.bodies.mm_per_unit = MM_PER_UNIT.get(self.calibration.units, 1.0)
+        return self.bodies.create(None if snap is None else snap.markers, name)
+
+    def rename_body(self, old: str, new: str) -> RigidBody:
+        return self.bodies.rename(old, new)
+
+    def delete_body(self, name: str) -> None:
+        self.bodies.delete(name)
+
+    def save_bodies(self, path: str | Path) -> list[RigidBody]:
+        """Write the bodies as a ``bodies.toml`` (SPEC section 7)."""
+        self.bodies.save(path)
+        return self.bodies.bodies
+
+    def load_bodies(self, path: str | Path) -> list[RigidBody]:
+        """Track a ``bodies.toml``'s bodies instead of the current ones."""
+        return self.bodies.load(path)
+
+    # ----------------------------------------------------------------------------------------
     # Settings and calibration
 
     def set_setting(self, section: str, key: str, value: Any) -> None:
@@ -980,7 +1039,7 @@ class Session:
             ))
         bones = self._bones(shown.names) if shown is not None else []
         return Snapshot(views[0].index if views else -1, states, shown, bones, paused,
-                        self.recording)
+                        self.recording, self.bodies.poses)
 
     def is_named(self, name: str) -> bool:
         """``name`` is a marker's name, not one the 3D tracker made up for an unnamed track
@@ -1387,6 +1446,8 @@ class Session:
     def _on_frame(self, markers: Markers3D, views: list[CameraView]) -> None:
         """In the capture thread, after each frame: keep what the preview and the
         calibration need (cheap: references and small copies)."""
+        self.bodies.mm_per_unit = MM_PER_UNIT.get(self.calibration.units, 1.0)
+        self.bodies.solve(views[0].index, markers)
         self._last = (markers, views)
         self._preparing = None
         self._last_index = views[0].index
