@@ -1,7 +1,8 @@
 """One camera's window: the live image, its POIs, their labels and the tracker's gates.
 
 A left click near a POI asks for its label (the main window opens the
-semantic selection); a right click near a labelled POI clears its label.
+semantic selection); a right click near a labelled POI clears its label; a shift-click
+selects (or unselects) the 3D marker there, for a new rigid body.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ LABEL_COLOUR = QtGui.QColor(60, 220, 90)
 COAST_COLOUR = QtGui.QColor(220, 220, 60)
 GATE_COLOUR = QtGui.QColor(80, 160, 255, 120)
 HIGHLIGHT_COLOUR = QtGui.QColor(255, 60, 200)
+SELECTED_COLOUR = QtGui.QColor(255, 64, 217)
 TEXT_COLOUR = QtGui.QColor(140, 255, 160)
 POI_RADIUS_PX = 6.0
 """Radius of the POI rings on screen, whatever the zoom."""
@@ -41,6 +43,7 @@ class Overlay(pg.GraphicsObject):
         self._rect = QtCore.QRectF(-0.5, -0.5, float(size[0]), float(size[1]))
         self.state: CameraState | None = None
         self.highlight: tuple[float, float] | None = None
+        self.selected = np.empty((0, 2))
         self.font = QtGui.QFont("Sans", 8)
         self._texts: dict[str, QtGui.QStaticText] = {}
         # One-pixel solid pens: Qt's fast path for outlines (wider or dashed ones are
@@ -49,6 +52,7 @@ class Overlay(pg.GraphicsObject):
             "poi": _pen(POI_COLOUR), "label": _pen(LABEL_COLOUR),
             "coast": _pen(COAST_COLOUR), "gate": _pen(GATE_COLOUR),
             "highlight": _pen(HIGHLIGHT_COLOUR, 3.0), "text": _pen(TEXT_COLOUR),
+            "selected": _pen(SELECTED_COLOUR),
         }
 
     def _text(self, name: str) -> QtGui.QStaticText:
@@ -85,6 +89,8 @@ class Overlay(pg.GraphicsObject):
                  ("poi", state.pois.xy, np.full(len(state.pois), r)),
                  ("label", xy[measured], np.full(int(measured.sum()), 1.25 * r)),
                  ("coast", xy[~measured], np.full(int((~measured).sum()), 1.25 * r))]
+        if len(self.selected):
+            rings.append(("selected", self.selected, np.full(len(self.selected), 1.7 * r)))
         if self.highlight is not None:
             rings.append(("highlight", np.array([self.highlight], dtype=np.float64),
                           np.array([2 * r])))
@@ -140,6 +146,8 @@ class CameraWindow(QtWidgets.QWidget):
     """(camera, x, y) px: a left click."""
     clear_clicked = QtCore.Signal(str, float, float)
     """(camera, x, y) px: a right click."""
+    select_clicked = QtCore.Signal(str, float, float)
+    """(camera, x, y) px: a shift-click (left button)."""
 
     def __init__(self, name: str, size: tuple[int, int],
                  parent: QtWidgets.QWidget | None = None) -> None:
@@ -212,6 +220,13 @@ class CameraWindow(QtWidgets.QWidget):
         """Ring the POI being labelled (None: no ring)."""
         self.overlay.set_highlight(xy)
 
+    def set_selection(self, xy: np.ndarray) -> None:
+        """Ring the selected markers at (k, 2) px (redrawn only when they moved)."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        if xy.shape != self.overlay.selected.shape or not np.array_equal(xy, self.overlay.selected):
+            self.overlay.selected = xy
+            self.overlay.update()
+
     # ----------------------------------------------------------------------------------------
 
     def view_to_widget(self, x: float, y: float) -> QtCore.QPoint:
@@ -224,7 +239,11 @@ class CameraWindow(QtWidgets.QWidget):
             return
         point = self.box.mapSceneToView(event.scenePos())
         x, y = float(point.x()), float(point.y())
-        if event.button() == QtCore.Qt.MouseButton.LeftButton:
+        shift = bool(event.modifiers() & QtCore.Qt.KeyboardModifier.ShiftModifier)
+        if event.button() == QtCore.Qt.MouseButton.LeftButton and shift:
+            event.accept()
+            self.select_clicked.emit(self.name, x, y)
+        elif event.button() == QtCore.Qt.MouseButton.LeftButton:
             event.accept()
             self.poi_clicked.emit(self.name, x, y)
         elif event.button() == QtCore.Qt.MouseButton.RightButton:

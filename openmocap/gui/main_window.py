@@ -175,6 +175,19 @@ class MainWindow(QtWidgets.QMainWindow):
         self.load_model_action = a("Load marker model…", self.load_marker_model,
                                    tip="Name markers by a saved marker model's distances",
                                    name="load_marker_model")
+        self.create_body_action = a("Create rigid body", self.create_body, "Ctrl+B",
+                                    "A rigid body of the selected markers (shift-click 3 or "
+                                    "more in a camera window or the 3D view)", name="create_body")
+        self.rename_body_action = a("Rename rigid body…", self.rename_body, name="rename_body")
+        self.delete_body_action = a("Delete rigid body…", self.delete_body, name="delete_body")
+        self.clear_selection_action = a("Clear marker selection", self.clear_selection,
+                                        name="clear_selection")
+        self.load_bodies_action = a("Load bodies…", self.load_bodies,
+                                    tip="Track the rigid bodies of a bodies.toml",
+                                    name="load_bodies")
+        self.save_bodies_action = a("Save bodies…", self.save_bodies,
+                                    tip="Save the rigid bodies as a bodies.toml",
+                                    name="save_bodies")
         self.settings_action = a("Settings", self.toggle_parameters, "Ctrl+P",
                                  "Show the detection and tracking parameters", checkable=True,
                                  name="settings")
@@ -205,6 +218,11 @@ class MainWindow(QtWidgets.QMainWindow):
                            self.load_labels_action, self.clear_labels_action])
         labels.addSeparator()
         labels.addActions([self.save_model_action, self.load_model_action])
+        bodies = bar.addMenu("&Bodies")
+        bodies.addActions([self.create_body_action, self.rename_body_action,
+                           self.delete_body_action, self.clear_selection_action])
+        bodies.addSeparator()
+        bodies.addActions([self.load_bodies_action, self.save_bodies_action])
         settings = bar.addMenu("&Settings")
         settings.addActions([self.settings_action, self.load_settings_action,
                              self.save_settings_action])
@@ -262,6 +280,12 @@ class MainWindow(QtWidgets.QMainWindow):
         label.setToolTip("Markers shown that carry a name, of all the markers shown")
         self.statusBar().addPermanentWidget(label)
         self.named_label = label
+        bodies = QtWidgets.QLabel()
+        bodies.setObjectName("status_bodies")
+        bodies.setStyleSheet("padding: 0 6px;")
+        bodies.setToolTip("Rigid bodies tracked in the newest frame, of those defined")
+        self.statusBar().addPermanentWidget(bodies)
+        self.bodies_label = bodies
 
     def _sync_camera_windows(self) -> None:
         """One window per camera of the session (cameras come and go)."""
@@ -277,6 +301,7 @@ class MainWindow(QtWidgets.QMainWindow):
             window = CameraWindow(cam.name, cam.size)
             window.poi_clicked.connect(self.poi_clicked)
             window.clear_clicked.connect(self.clear_clicked)
+            window.select_clicked.connect(self.select_clicked)
             sub = self.mdi.addSubWindow(window)
             sub.setWindowTitle(f"{cam.name} — {cam.size[0]}×{cam.size[1]}")
             sub.show()
@@ -302,6 +327,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.preview_window = self.mdi.addSubWindow(self.preview)
         self.preview_window.setWindowTitle("3D preview")
         self.preview_window.setObjectName("preview_window")
+        self.preview.marker_picked.connect(self.marker_picked)
         self.arrange()
         snapshot = self.session.snapshot(images=False, cameras=[])
         if snapshot is not None:
@@ -356,6 +382,7 @@ class MainWindow(QtWidgets.QMainWindow):
             window = self.camera_windows.get(state.name)
             if window is not None:
                 window.show_state(state, snapshot.paused)
+                window.set_selection(self.session.selection_in(state.name))
                 self._shown[state.name] = (state.index, snapshot.paused)
         self._show_preview(snapshot, force=True)
         self.display_count += 1
@@ -374,7 +401,7 @@ class MainWindow(QtWidgets.QMainWindow):
         key = (snapshot.index, snapshot.paused, id(snapshot.markers))
         if force or key != self._preview_shown:
             self._preview_shown = key
-            self.preview.show_snapshot(snapshot)
+            self.preview.show_snapshot(snapshot, self.session.bodies.selected)
 
     def refresh_next_camera(self) -> None:
         """Draw the newest frame in the next camera window in turn (skipped when it shows that
@@ -395,6 +422,7 @@ class MainWindow(QtWidgets.QMainWindow):
         key = (state.index, snapshot.paused)
         if key != self._shown.get(name) or window.state is None:
             window.show_state(state, snapshot.paused)
+            window.set_selection(self.session.selection_in(name))
             self._shown[name] = key
             self.display_count += 1
 
@@ -406,6 +434,10 @@ class MainWindow(QtWidgets.QMainWindow):
             if label is not None:
                 label.setText(f"{cam.name}  {cam.size[0]}×{cam.size[1]}  "
                               f"{fps.get(cam.name, 0.0):5.1f} fps")
+        poses = self.session.bodies.poses
+        defined = len(self.session.bodies.bodies)
+        tracked = 0 if poses is None else int(poses.tracked.sum())
+        self.bodies_label.setText(f"{tracked}/{defined} bodies" if defined else "")
         named, shown = self.session.name_counts()
         self.named_label.setText(f"{named}/{shown} named")
         self.named_label.setStyleSheet("padding: 0 6px;" + (
@@ -446,6 +478,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.record_action.setText("Stop recording" if recording else "Start recording")
         self.pause_action.setEnabled(not recording)
         self.pause_action.setChecked(self.session.paused)
+        defined = bool(self.session.bodies.bodies)
+        for action in (self.rename_body_action, self.delete_body_action,
+                       self.save_bodies_action):
+            action.setEnabled(defined)
         for action in (self.load_labels_action, self.clear_labels_action,
                        self.load_calibration_action, self.calibrate_action,
                        self.load_settings_action):
@@ -595,6 +631,84 @@ class MainWindow(QtWidgets.QMainWindow):
             if model is not None:
                 self.show_message("info", f"Marker model ({len(model)} markers) loaded from "
                                   f"{path}")
+
+    # ----------------------------------------------------------------------------------------
+    # Rigid bodies
+
+    def select_clicked(self, camera: str, x: float, y: float) -> None:
+        """Select (or unselect) the marker under a shift-click in a camera window."""
+        picked = self.session.select_marker(camera, (x, y))
+        if picked is None:
+            self.statusBar().showMessage(f"{camera}: no marker within {PICK_PX:g} px of the "
+                                         "click", 4000)
+            return
+        self._selection_changed(*picked)
+
+    def marker_picked(self, name: str) -> None:
+        """Select (or unselect) a marker shift-clicked in the 3D preview."""
+        self._selection_changed(name, self.session.select_marker_named(name))
+
+    def _selection_changed(self, name: str, selected: bool) -> None:
+        count = len(self.session.bodies.selected)
+        self.statusBar().showMessage(f"{name} {'selected' if selected else 'unselected'} "
+                                     f"({count} marker{'s' * (count != 1)} selected)", 5000)
+        self.refresh_display()
+
+    def clear_selection(self) -> None:
+        self.session.bodies.clear_selection()
+        self.refresh_display()
+
+    def create_body(self, name: str | None = None) -> None:
+        """A rigid body of the selected markers (named body1, body2... unless ``name``)."""
+        body = self._guard("rigid body", lambda: self.session.create_body(name))
+        if body is not None:
+            self.show_message("info", f"Rigid body {body.name} (id {body.id}) of "
+                              f"{', '.join(body.markers)}")
+        self.refresh_display()
+
+    def _ask_body(self, title: str) -> str | None:
+        names = [b.name for b in self.session.bodies.bodies]
+        if not names:
+            self.show_message("warning", f"{title}: no rigid body is defined yet")
+            return None
+        if len(names) == 1:
+            return names[0]
+        name, ok = QtWidgets.QInputDialog.getItem(self, title, "Body:", names, 0, False)
+        return name if ok else None
+
+    def rename_body(self, old: str | None = None, new: str | None = None) -> None:
+        old = old or self._ask_body("Rename rigid body")
+        if not old:
+            return
+        if new is None:
+            new, ok = QtWidgets.QInputDialog.getText(self, "Rename rigid body",
+                                                     f"New name of {old}:", text=old)
+            if not ok:
+                return
+        body = self._guard("rigid body", lambda: self.session.rename_body(old, new))
+        if body is not None:
+            self.show_message("info", f"Rigid body {old} renamed {body.name}")
+
+    def delete_body(self, name: str | None = None) -> None:
+        name = name or self._ask_body("Delete rigid body")
+        if name and self._guard("rigid body", lambda: self.session.delete_body(name)):
+            self.show_message("info", f"Rigid body {name} deleted")
+
+    def load_bodies(self, path: str | Path | None = None) -> None:
+        path = path or self._ask_open("Load rigid bodies", "Bodies (*.toml);;All files (*)")
+        if path:
+            bodies = self._guard("bodies", lambda: self.session.load_bodies(path))
+            if bodies:
+                self.show_message("info", f"{len(bodies)} rigid bod"
+                                  f"{'ies' if len(bodies) != 1 else 'y'} loaded from {path}")
+
+    def save_bodies(self, path: str | Path | None = None) -> None:
+        path = path or self._ask_save("Save rigid bodies", "bodies.toml", "Bodies (*.toml)")
+        if path:
+            bodies = self._guard("bodies", lambda: self.session.save_bodies(path))
+            if bodies:
+                self.show_message("info", f"{len(bodies)} rigid bod"
+                                  f"{'ies' if len(bodies) != 1 else 'y'} saved to {path}")
 
     # ----------------------------------------------------------------------------------------
     # Capture

@@ -1,7 +1,9 @@
-"""The 3D preview (pyqtgraph.opengl): markers and their names, bones, camera frusta, the floor.
+"""The 3D preview (pyqtgraph.opengl): markers and their names, bones, camera frusta, the floor,
+and each tracked rigid body's axes (x red, y green, z blue) with its name.
 
 Drag to orbit, middle-drag (or Ctrl-drag) to pan, the wheel to zoom: the
-controls of :class:`pyqtgraph.opengl.GLViewWidget`.
+controls of :class:`pyqtgraph.opengl.GLViewWidget`. Shift-click a marker to select it
+(or unselect it) for a new rigid body.
 """
 
 from __future__ import annotations
@@ -11,8 +13,9 @@ import time
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from openmocap.bodies.model import BodyPoses
 from openmocap.calibration.camera import Calibration
-from openmocap.session import Snapshot
+from openmocap.session import PICK_PX, Snapshot
 from openmocap.types import MM_PER_UNIT
 
 FRUSTUM_MM = 400.0
@@ -20,6 +23,60 @@ FRUSTUM_MM = 400.0
 MARKER_COLOUR = (0.35, 1.0, 0.45, 1.0)
 BONE_COLOUR = (0.85, 0.85, 0.9, 1.0)
 FRUSTUM_COLOUR = (1.0, 0.7, 0.1, 1.0)
+SELECTED_COLOUR = (1.0, 0.25, 0.85, 1.0)
+AXIS_MM = 250.0
+"""Length of the drawn axes of a rigid body, mm."""
+AXIS_COLOURS = np.array([(1.0, 0.2, 0.2, 1.0), (0.2, 1.0, 0.2, 1.0), (0.3, 0.5, 1.0, 1.0)])
+"""x, y, z."""
+
+
+def rotation_matrix(quaternion: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) rotations of (B, 4) unit quaternions x, y, z, w (scalar last)."""
+    q = np.asarray(quaternion, np.float64).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)
+
+
+def body_axes(poses: BodyPoses | None, mm_per_unit: float = 1.0, length_mm: float = AXIS_MM
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The axes of each tracked body as line segments: (6T, 3) end points in world units
+    (pivot to x, pivot to y, pivot to z per body) and their (6T, 4) colours; nothing for a
+    body not tracked."""
+    if poses is None:
+        return np.zeros((0, 3)), np.zeros((0, 4))
+    ok = np.asarray(poses.tracked, bool) & np.isfinite(poses.position).all(axis=1)
+    ok &= np.isfinite(poses.quaternion).all(axis=1)
+    if not ok.any():
+        return np.zeros((0, 3)), np.zeros((0, 4))
+    pivot = poses.position[ok] / mm_per_unit
+    ends = pivot[:, None] + rotation_matrix(poses.quaternion[ok]).transpose(0, 2, 1) * (
+        length_mm / mm_per_unit)  # row k of R^T: the body's axis k in the world
+    pos = np.stack([np.repeat(pivot[:, None], 3, axis=1), ends], axis=2).reshape(-1, 3)
+    colour = np.tile(np.repeat(AXIS_COLOURS, 2, axis=0), (int(ok.sum()), 1))
+    return pos, colour
+
+
+def pick_on_screen(xyz: np.ndarray, mvp: np.ndarray, size: tuple[float, float],
+                   xy: tuple[float, float], radius: float = PICK_PX) -> int:
+    """The row of ``xyz`` (n, 3) whose projection by ``mvp`` (4, 4) into a view of ``size``
+    (w, h) px is nearest ``xy`` (px, y down), within ``radius`` px; -1 for none."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    if not len(xyz):
+        return -1
+    clip = np.column_stack([xyz, np.ones(len(xyz))]) @ np.asarray(mvp, np.float64).T
+    front = (clip[:, 3] > 1e-9) & np.isfinite(clip).all(axis=1)
+    ndc = clip[:, :2] / np.where(front, clip[:, 3], 1.0)[:, None]
+    w, h = size
+    screen = np.column_stack([(ndc[:, 0] + 1) * 0.5 * w, (1 - ndc[:, 1]) * 0.5 * h])
+    distance = np.where(front, np.linalg.norm(screen - np.asarray(xy, np.float64), axis=1),
+                        np.inf)
+    row = int(np.argmin(distance))
+    return row if distance[row] <= radius else -1
 
 
 def opengl_available() -> bool:
@@ -149,8 +206,10 @@ class Preview3D(QtWidgets.QWidget):
     """The markers of each :class:`~openmocap.session.Snapshot`, live.
 
     ``paints`` counts the frames OpenGL drew, ``updates`` the snapshots shown:
-    a benchmark reads them.
+    a benchmark reads them. ``marker_picked(name)``: a marker was shift-clicked.
     """
+
+    marker_picked = QtCore.Signal(str)
 
     def __init__(self, calibration: Calibration, parent: QtWidgets.QWidget | None = None
                  ) -> None:
@@ -194,6 +253,15 @@ class Preview3D(QtWidgets.QWidget):
                 super().paintGL(*args, **kwargs)
                 preview._painted()
 
+            def mousePressEvent(self, event) -> None:  # noqa: N802, ANN001 - Qt's
+                shift = QtCore.Qt.KeyboardModifier.ShiftModifier
+                if (event.button() == QtCore.Qt.MouseButton.LeftButton
+                        and event.modifiers() & shift):
+                    preview.pick(event.position().x(), event.position().y())
+                    event.accept()
+                    return
+                super().mousePressEvent(event)
+
         self.gl = _View()
         self.gl.setBackgroundColor((18, 18, 24))
         self.container = QtWidgets.QWidget.createWindowContainer(self.gl, self)
@@ -213,11 +281,20 @@ class Preview3D(QtWidgets.QWidget):
                                        color=BONE_COLOUR, antialias=False)
         self.frusta = gl.GLLinePlotItem(pos=np.zeros((0, 3)), mode="lines", width=1.0,
                                         color=FRUSTUM_COLOUR, antialias=False)
-        for item in (self.grid, self.frusta, self.bones, self.markers):
+        self.selected = gl.GLScatterPlotItem(pos=np.zeros((0, 3)), size=16.0,
+                                             color=SELECTED_COLOUR, pxMode=True)
+        self.selected.setGLOptions("translucent")
+        self.axes = gl.GLLinePlotItem(pos=np.zeros((0, 3)), mode="lines", width=3.0,
+                                      color=np.zeros((0, 4)), antialias=False)
+        for item in (self.grid, self.frusta, self.bones, self.selected, self.markers, self.axes):
             self.gl.addItem(item)
         self.names = _Names(gl.GLGraphicsItem.GLGraphicsItem)
         self.gl.addItem(self.names.item)
+        self.body_names = _Names(gl.GLGraphicsItem.GLGraphicsItem)
+        self.body_names.colour = QtGui.QColor(255, 230, 120)
+        self.gl.addItem(self.body_names.item)
         self.show_names = True
+        self._shown_markers: tuple[list[str], np.ndarray] = ([], np.zeros((0, 3)))
         self.set_calibration(calibration)
 
     def set_calibration(self, calibration: Calibration) -> None:
@@ -242,13 +319,21 @@ class Preview3D(QtWidgets.QWidget):
         self.gl.setCameraPosition(pos=QVector3D(*(float(v) for v in middle)),
                                   distance=0.75 * span, elevation=22, azimuth=-60)
 
-    def show_snapshot(self, snapshot: Snapshot) -> None:
+    def show_snapshot(self, snapshot: Snapshot, selected: list[str] | tuple[str, ...] = ()
+                      ) -> None:
+        """Draw a frame's markers, bones and rigid bodies; ``selected`` markers ringed."""
         markers = snapshot.markers
         if self.gl is None or markers is None:
             return
         xyz = markers.xyz
         seen = np.isfinite(xyz).all(axis=1)
         self.markers.setData(pos=xyz[seen] if seen.any() else np.zeros((0, 3)))
+        self._shown_markers = ([n for n, ok in zip(markers.names, seen, strict=True) if ok],
+                               xyz[seen])
+        chosen = set(selected)
+        ringed = seen & np.array([n in chosen for n in markers.names], bool)
+        self.selected.setData(pos=xyz[ringed] if ringed.any() else np.zeros((0, 3)))
+        self.show_bodies(snapshot.bodies)
         bones = [(a, b) for a, b in snapshot.bones if seen[a] and seen[b]]
         if bones:
             pairs = np.array(bones).reshape(-1)
@@ -259,6 +344,45 @@ class Preview3D(QtWidgets.QWidget):
         self.updates += 1
         self.caption.setText(f"frame {snapshot.index}  ·  {int(seen.sum())}/{len(seen)} "
                              f"markers  ·  {self.paint_rate():.0f} fps drawn")
+
+    def show_bodies(self, poses: BodyPoses | None) -> None:
+        """Draw the axes and the name of each tracked body of ``poses`` (none of the others)."""
+        if self.gl is None:
+            return
+        unit = MM_PER_UNIT.get(self.calibration.units, 1.0)
+        pos, colour = body_axes(poses, unit)
+        self.axes.setData(pos=pos, color=colour)
+        self.axes.setVisible(len(pos) > 0)
+        if poses is None or not len(pos):
+            self.body_names.set_data([], np.zeros((0, 3)))
+            return
+        ok = np.asarray(poses.tracked, bool) & np.isfinite(poses.position).all(axis=1)
+        ok &= np.isfinite(poses.quaternion).all(axis=1)
+        self.body_names.set_data([n for n, k in zip(poses.names, ok, strict=True) if k],
+                                 poses.position[ok] / unit)
+
+    @property
+    def axes_points(self) -> int:
+        """End points of the body axes drawn (6 per tracked body)."""
+        if self.gl is None or self.axes.pos is None or not self.axes.visible():
+            return 0
+        return int(len(self.axes.pos))
+
+    def pick(self, x: float, y: float) -> str | None:
+        """Emit ``marker_picked`` for the shown marker nearest view point (x, y) px (within
+        :data:`~openmocap.session.PICK_PX`); its name, or None."""
+        if self.gl is None:
+            return None
+        names, xyz = self._shown_markers
+        view = self.gl
+        viewport = view.getViewport()
+        mvp = view.projectionMatrix(viewport, viewport) * view.viewMatrix()
+        matrix = np.array(mvp.data(), np.float64).reshape(4, 4).T
+        row = pick_on_screen(xyz, matrix, (view.width(), view.height()), (x, y))
+        if row < 0:
+            return None
+        self.marker_picked.emit(names[row])
+        return names[row]
 
     def _set_names(self, names: list[str], xyz: np.ndarray, seen: np.ndarray) -> None:
         if self.show_names:
