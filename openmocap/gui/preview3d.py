@@ -286,6 +286,9 @@ class Preview3D(QtWidgets.QWidget):
         self.selected.setGLOptions("translucent")
         self.axes = gl.GLLinePlotItem(pos=np.zeros((0, 3)), mode="lines", width=3.0,
                                       color=np.zeros((0, 4)), antialias=False)
+        from OpenGL import GL
+
+        self.axes.setGLOptions({GL.GL_DEPTH_TEST: False, GL.GL_BLEND: False})  # on top
         for item in (self.grid, self.frusta, self.bones, self.selected, self.markers, self.axes):
             self.gl.addItem(item)
         self.names = _Names(gl.GLGraphicsItem.GLGraphicsItem)
