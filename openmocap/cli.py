@@ -18,7 +18,7 @@ SLOW_START_S = 5.0
 
 COMMAND_MODULES: tuple[str, ...] = (
     "openmocap.capture_command", "openmocap.calibration.command", "openmocap.batch_command",
-    "openmocap.labels.model_command", "openmocap.repair_command",
+    "openmocap.labels.model_command", "openmocap.repair_command", "openmocap.bodies.command",
 )
 """Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
 ``func`` (taking the parsed arguments, returning an exit status) as a default."""
@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     render = sub.add_parser("render", help="write a synthetic take with its ground truth")
     render.add_argument("out", type=Path, metavar="OUT", help="take folder to create")
-    render.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
+    render.add_argument("--cameras", type=int, default=None,
+                        help="number of cameras (default 4; 6 with --bodies)")
     render.add_argument("--frames", type=int, default=None, help="frames to render (default all)")
     render.add_argument("--rate", type=float, default=100.0, help="frame rate, Hz (default 100)")
     render.add_argument("--motion", type=Path, default=None,
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="play the motion this many times as fast (default 1)")
     render.add_argument("--no-clutter", action="store_true", help="no reflections or hot pixels")
     render.add_argument("--no-occlusion", action="store_true", help="markers never hidden")
+    render.add_argument("--bodies", type=int, default=None, metavar="N",
+                        help="N similar 4-marker rigid bodies flying through a 3 x 3 x 2 m "
+                        "volume instead of a motion (default frames 1000, cameras 6)")
     render.add_argument("--force", action="store_true", help="replace OUT if it exists")
     render.add_argument("--quiet", action="store_true", help="no progress output")
     render.set_defaults(func=_render)
@@ -123,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     process.add_argument("--force", action="store_true",
                          help="write the output even when (almost) nothing was reconstructed "
                          "(the exit status is still 3)")
+    process.add_argument("--bodies", type=Path, default=None, metavar="FILE",
+                         help="bodies.toml: solve the rigid bodies, write OUTPUT.bodies.csv "
+                         "and name their markers")
     _settings_arguments(process)
     process.add_argument("--quiet", action="store_true", help="no progress output")
     process.set_defaults(func=_process)
@@ -192,6 +199,8 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings
 def _render(args: argparse.Namespace) -> int:
     from openmocap.synthetic.take import render_take
 
+    if args.cameras is None:
+        args.cameras = 6 if args.bodies is not None else 4
     if args.cameras < 1:
         raise InputError("--cameras", f"must be at least 1, got {args.cameras}")
     if args.frames is not None and args.frames < 1:
@@ -199,6 +208,8 @@ def _render(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise InputError(args.out, "already exists (use --force to replace it)")
     progress = None if args.quiet else _progress("render", "frame")
+    if args.bodies is not None:
+        return _render_bodies(args, progress)
     path = render_take(
         args.out,
         motion=args.motion,
@@ -224,6 +235,24 @@ def _render(args: argparse.Namespace) -> int:
                   file=sys.stderr)
     if not args.quiet:
         print(f"wrote {path}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _render_bodies(args: argparse.Namespace, progress) -> int:
+    from openmocap.synthetic.bodies import render_body_take
+
+    if args.bodies < 1:
+        raise InputError("--bodies", f"must be at least 1, got {args.bodies}")
+    if args.motion is not None:
+        raise InputError("--bodies", "cannot be given with --motion")
+    path, _ = render_body_take(args.out, args.bodies, args.frames or 1000, args.cameras, args.rate,
+                               args.seed, args.speed, not args.no_clutter,
+                               not args.no_occlusion, progress, args.force)
+    if progress is not None:
+        progress.close()
+    if not args.quiet:
+        print(f"wrote {path} ({args.bodies} bodies; truth in ground_truth_bodies.npz and "
+              "true_bodies.toml)", file=sys.stderr)
     return EXIT_OK
 
 
@@ -256,6 +285,7 @@ def _process(args: argparse.Namespace) -> int:
             model=args.model,
             unnamed=args.unnamed,
             force=args.force,
+            bodies=args.bodies,
         )
         finished()  # the file is in place: a Ctrl-C now would only misreport it
     finally:

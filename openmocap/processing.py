@@ -44,6 +44,8 @@ class ProcessResult:
     unusable: str | None = None
     """Why the result is not usable (SPEC section 5, exit status 3), when ``force`` wrote it
     anyway; otherwise such a run raises :class:`~openmocap.errors.UnusableResult`."""
+    bodies: Path | None = None
+    """``OUT.bodies.csv``, the rigid bodies' poses (``--bodies``), if any."""
 
     @property
     def camera_frames_per_second(self) -> float:
@@ -123,6 +125,7 @@ def process_take(
     model: str | Path | None = None,
     unnamed: str = "keep",
     force: bool = False,
+    bodies: str | Path | None = None,
 ) -> ProcessResult:
     """Detect, track and reconstruct a take; write its markers.
 
@@ -146,8 +149,16 @@ def process_take(
     output file. A run that reconstructs (almost) nothing raises
     :class:`~openmocap.errors.UnusableResult` and writes nothing, unless ``force``
     (then the result's ``unusable`` says why); an existing output is left untouched.
+    ``bodies`` (``--bodies bodies.toml``, SPEC section 7) solves the rigid bodies in every
+    frame: their poses go to ``OUT.bodies.csv`` and their markers into the marker file
+    under the bodies' marker names (this makes processing offline too).
     """
     settings = settings or Settings()
+    body_defs = None
+    if bodies is not None:
+        from openmocap.bodies.model import read_bodies
+
+        body_defs = read_bodies(bodies)
     take = open_take(take_path, rate)
     warnings = list(take.warnings)
     if n_frames is not None and n_frames < 1:
@@ -184,7 +195,7 @@ def process_take(
     warnings += _labels_outside(clicks, cameras, labels_path)
     core = Core(cameras, rig, clicks, settings, str(calibration_path), str(labels_path))
     core.name_online = False
-    offline = labeller_template is not None or fill_gaps is not None or naming
+    offline = labeller_template is not None or fill_gaps is not None or naming or bool(body_defs)
     total = len(cameras[0])
     seen_pois = _PoiRecord()  # for looking again (reconstruction/refind.py)
     outcome = Outcome(take.cameras)
@@ -224,7 +235,7 @@ def process_take(
         skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps,
         naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by,
         measure=(seen_pois.frames, core.calibration, settings) if naming else None,
-        usable=usable, force=force)
+        usable=usable, force=force, bodies=body_defs)
     result.warnings[:0] = warnings
     return result
 
@@ -252,6 +263,7 @@ def write_markers(
     measure: tuple | None = None,
     usable: Callable[[np.ndarray], str | None] | None = None,
     force: bool = False,
+    bodies: list | None = None,
 ) -> ProcessResult:
     """The offline end of :func:`process_take`: name from ``template``, fill gaps, write.
 
@@ -264,7 +276,9 @@ def write_markers(
     frame, calibration, settings)``: the named markers are looked for again in their gaps
     (:func:`~openmocap.reconstruction.refind.refind`). ``usable(xyz)`` says why the table to
     be written is not usable (None: it is); then nothing is written and
-    :class:`~openmocap.errors.UnusableResult` is raised, unless ``force``.
+    :class:`~openmocap.errors.UnusableResult` is raised, unless ``force``. ``bodies``
+    (RigidBody list): solve them (:mod:`openmocap.bodies.table`), write ``OUT.bodies.csv``
+    and give their markers the bodies' marker names.
     """
     labeller_template = template
     warnings: list[str] = []
@@ -291,6 +305,13 @@ def write_markers(
         if unnamed == "drop":
             names = [names[j] for j in named]
             xyz, residual, seen_by = xyz[:, named], residual[:, named], seen_by[:, named]
+    poses = None
+    if bodies:
+        from openmocap.bodies.table import relabel, solve_table
+
+        poses, assigned = solve_table(bodies, names, xyz * MM_PER_UNIT.get(units, 1.0), rate)
+        names, (xyz, residual, seen_by) = relabel(bodies, names, assigned, xyz, residual,
+                                                  seen_by)
     mask = np.zeros(xyz.shape[:2], bool)
     gaps = []
     if fill_gaps is not None:
@@ -304,7 +325,7 @@ def write_markers(
     writer = make_writer(fmt, output, names, rate, units, skeleton)
     # The writer flags the filled samples where its format can (C3D: the residual, CSV: a
     # column); the sidecar lists them for every format.
-    sidecar = None
+    sidecar = body_file = None
     try:
         for f in range(len(xyz)):
             writer.write(Markers3D(list(names), xyz[f], residual[f], seen_by[f]),
@@ -315,17 +336,24 @@ def write_markers(
 
             sidecar = output.with_name(output.name + ".filled.csv")
             write_atomic(sidecar, gaps_csv(gaps, names).encode())
+        if poses is not None:
+            from openmocap.bodies.csv import bodies_csv_path, write_bodies_csv
+
+            body_file = write_bodies_csv(bodies_csv_path(output), poses.names, rate,
+                                         poses.position, poses.quaternion, poses.residual,
+                                         poses.markers, poses.tracked)
         writer.close()
     except BaseException:
         writer.abort()
-        if sidecar is not None:
-            sidecar.unlink(missing_ok=True)
+        for extra in (sidecar, body_file):
+            if extra is not None:
+                extra.unlink(missing_ok=True)
         raise
     summary.names = list(names)
     measured = np.isfinite(residual) & ~mask
     mean = float(residual[measured].mean()) if measured.any() else float("nan")
     return ProcessResult(output, summary, cameras, decode_seconds, warnings, sidecar, mean,
-                         problem)
+                         problem, body_file)
 
 
 REFIND_GATE_MM = 15.0

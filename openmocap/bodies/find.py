@@ -1,0 +1,280 @@
+"""Finding the rigid bodies in a take's reconstructed markers (``openmocap bodies``).
+
+The columns of a marker table are track fragments: one marker may be several columns (its
+track broke and started again). :func:`find_bodies`
+
+1. measures every pair of moving columns seen together long enough: the median and the
+   spread (robust standard deviation) of their distance;
+2. splits the spreads into rigid and not at their widest gap (on a log scale): pairs on one
+   body spread by the reconstruction's noise (sub-millimetre), pairs on different bodies by
+   their motion (centimetres and more), so the threshold is the data's own;
+3. joins the rigid pairs into clusters, and within a cluster merges the fragments of one
+   marker (never seen together, the same distances to the others);
+4. takes each cluster of 3 or more markers as a body, ``body1``..., with its layout
+   averaged over every frame (Procrustes: each frame fitted with Kabsch and brought into
+   the body frame), centred on its centroid (the pivot), axes the world's at the frame
+   the layout started from;
+5. warns when two bodies are too alike for :class:`~openmocap.bodies.solve.BodySolver` to
+   tell apart, giving the distances.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from openmocap.bodies.model import RigidBody
+from openmocap.bodies.solve import TOLERANCE_MM
+from openmocap.reconstruction.rigid import rigid_fit
+
+MIN_TOGETHER_S = 0.3
+"""Two columns are compared only if seen together this long (s)."""
+MIN_TRAVEL_MM = 50.0
+"""A column that moves less than this (its positions' 5-95 % range) is static: a static
+reflection, or a marker lying still, whose distances say nothing of rigidity."""
+MAX_RIGID_SPREAD_MM = 5.0
+"""Whatever the gap says: a pair whose distance spreads more than this is not rigid."""
+MIN_GAP_RATIO = 3.0
+"""The widest gap must separate the rigid spreads from the others by this factor."""
+
+
+@dataclass
+class FoundBodies:
+    """What :func:`find_bodies` found.
+
+    bodies : the bodies, ``body1``... in order of first appearance.
+    columns : for each body, per marker, the table columns (fragments) that are it.
+    noise_mm : the rigid pairs' median distance spread (robust std), mm.
+    threshold_mm : the spread below which a pair was taken as rigid, mm.
+    warnings : bodies too alike to tell apart, with their distances.
+    """
+
+    bodies: list[RigidBody]
+    columns: list[list[list[int]]]
+    noise_mm: float
+    threshold_mm: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def pair_statistics(xyz: np.ndarray, min_together: int) -> tuple[np.ndarray, ...]:
+    """(together, median, spread, travel) of every pair of columns of ``xyz`` (F, n, 3) mm:
+    frames seen together (n, n) int, the distance's median and robust standard deviation
+    (n, n) mm (NaN where seen together fewer than ``min_together`` frames), and each
+    column's travel (n,) mm."""
+    n = xyz.shape[1]
+    seen = np.isfinite(xyz).all(axis=-1)
+    together = seen.T.astype(np.int64) @ seen.astype(np.int64)
+    median = np.full((n, n), np.nan)
+    spread = np.full((n, n), np.nan)
+    with np.errstate(invalid="ignore"):
+        lo, hi = np.nanpercentile(xyz, [5, 95], axis=0) if len(xyz) else (xyz[0], xyz[0])
+    travel = np.nan_to_num(np.linalg.norm(hi - lo, axis=-1))
+    for i in range(n):
+        partners = np.flatnonzero((together[i] >= min_together) & (np.arange(n) > i))
+        if not len(partners):
+            continue
+        d = np.linalg.norm(xyz[:, i:i + 1] - xyz[:, partners], axis=-1)  # (F, k), NaN unseen
+        q = np.nanpercentile(d, [25, 50, 75], axis=0)
+        median[i, partners] = median[partners, i] = q[1]
+        spread[i, partners] = spread[partners, i] = (q[2] - q[0]) / 1.349
+    return together, median, spread, travel
+
+
+def rigid_threshold(spreads: np.ndarray) -> float | None:
+    """The spread (mm) that separates rigid pairs from the rest: the geometric middle of
+    the widest gap between sorted log spreads with at least 3 pairs below it, or None when
+    no gap of :data:`MIN_GAP_RATIO` exists below :data:`MAX_RIGID_SPREAD_MM`."""
+    s = np.sort(spreads[np.isfinite(spreads)])
+    s = np.maximum(s, 1e-3)
+    if len(s) < 3:
+        return None
+    if len(s) >= 3 and s[-1] <= MAX_RIGID_SPREAD_MM and s[-1] / s[0] < MIN_GAP_RATIO:
+        return float(s[-1] * 1.5)  # every pair rigid: one body alone in the take
+    logs = np.log(s)
+    gaps = np.diff(logs)
+    gaps[:2] = -np.inf  # at least 3 pairs below (a triangle)
+    gaps[s[:-1] > MAX_RIGID_SPREAD_MM] = -np.inf
+    k = int(np.argmax(gaps))
+    if not np.isfinite(gaps[k]) or gaps[k] < np.log(MIN_GAP_RATIO):
+        return None
+    return float(min(np.sqrt(s[k] * s[k + 1]), MAX_RIGID_SPREAD_MM))
+
+
+def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -> FoundBodies:
+    """The rigid bodies among the columns of ``xyz`` (F, n, 3) mm (NaN where unseen).
+
+    ``rate`` (Hz) turns :data:`MIN_TOGETHER_S` into frames; ``tolerance`` (mm) is the
+    solver's, for the warning about bodies too alike. Returns no body when nothing is
+    rigid (the caller decides what that means).
+    """
+    xyz = np.asarray(xyz, np.float64)
+    min_together = max(10, int(round(MIN_TOGETHER_S * rate)))
+    together, median, spread, travel = pair_statistics(xyz, min_together)
+    moving = travel >= MIN_TRAVEL_MM
+    candidate = np.isfinite(spread) & moving[:, None] & moving[None]
+    iu = np.triu_indices(len(spread), 1)
+    threshold = rigid_threshold(spread[iu][candidate[iu]])
+    if threshold is None:
+        return FoundBodies([], [], float("nan"), float("nan"))
+    rigid = candidate & (spread <= threshold)
+    noise = float(np.median(spread[rigid]))
+    merge_tol = max(threshold, 4.0 * noise)
+    seen = np.isfinite(xyz).all(axis=-1)
+    first = np.where(seen.any(axis=0), np.argmax(seen, axis=0), len(xyz))
+
+    clusters = _components(rigid)
+    found: list[tuple[int, list[list[int]]]] = []
+    for cluster in clusters:
+        markers = _merge_fragments(cluster, rigid, median, together, first, seen, merge_tol)
+        markers = [m for m in markers if sum(_rigid_partners(m, markers, rigid)) >= 2]
+        if len(markers) >= 3:
+            found.append((min(int(first[c]) for m in markers for c in m), markers))
+    found.sort(key=lambda f: f[0])
+    bodies, columns = [], []
+    for k, (_, markers) in enumerate(found):
+        track = np.full((len(xyz), len(markers), 3), np.nan)
+        for j, cols in enumerate(sorted(markers, key=lambda m: min(first[m]))):
+            for c in cols:
+                fill = seen[:, c] & ~np.isfinite(track[:, j]).all(axis=1)
+                track[fill, j] = xyz[fill, c]
+        layout = body_layout(track, merge_tol)
+        if layout is None:
+            continue
+        name = f"body{len(bodies) + 1}"
+        bodies.append(RigidBody(name, len(bodies) + 1, layout,
+                                tuple(f"{name}_{j + 1}" for j in range(len(layout))),
+                                np.zeros(3)))
+        columns.append([list(m) for m in sorted(markers, key=lambda m: min(first[m]))])
+        del k
+    return FoundBodies(bodies, columns, noise, threshold, too_alike(bodies, tolerance))
+
+
+def _components(edges: np.ndarray) -> list[list[int]]:
+    """Connected components (of 3 columns or more) of a boolean adjacency matrix."""
+    n = len(edges)
+    label = np.full(n, -1)
+    out = []
+    for start in range(n):
+        if label[start] >= 0 or not edges[start].any():
+            continue
+        stack, members = [start], []
+        label[start] = start
+        while stack:
+            i = stack.pop()
+            members.append(i)
+            for j in np.flatnonzero(edges[i] & (label < 0)):
+                label[j] = start
+                stack.append(int(j))
+        if len(members) >= 3:
+            out.append(sorted(members))
+    return out
+
+
+def _merge_fragments(cluster: list[int], rigid: np.ndarray, median: np.ndarray,
+                     together: np.ndarray, first: np.ndarray, seen: np.ndarray, tol: float
+                     ) -> list[list[int]]:
+    """The cluster's columns grouped by marker: a column joins a group it is never seen
+    with (2 frames at most) whose distances to at least 2 common rigid partners are its
+    own, within ``tol`` mm; the longest columns first."""
+    counts = seen[:, cluster].sum(axis=0)
+    order = [cluster[i] for i in np.argsort(-counts, kind="stable")]
+    groups: list[list[int]] = []
+    for c in order:
+        best, best_err = None, np.inf
+        for g, members in enumerate(groups):
+            if together[c, members].max() > 2:
+                continue
+            errs = []
+            for p in cluster:
+                if p in members or p == c or not rigid[c, p]:
+                    continue
+                ref = [median[m, p] for m in members if rigid[m, p]]
+                if ref:
+                    errs.append(abs(median[c, p] - float(np.mean(ref))))
+            if len(errs) >= 2 and max(errs) <= tol and max(errs) < best_err:
+                best, best_err = g, max(errs)
+        if best is None:
+            groups.append([c])
+        else:
+            groups[best].append(c)
+    return groups
+
+
+def _rigid_partners(marker: list[int], markers: list[list[int]], rigid: np.ndarray
+                    ) -> list[bool]:
+    return [bool(rigid[np.ix_(marker, other)].any()) for other in markers if other is not marker]
+
+
+def body_layout(track: np.ndarray, tol: float, rounds: int = 4) -> np.ndarray | None:
+    """(N, 3) layout, mm, centred on its centroid, from one body's markers over time
+    ``track`` (F, N, 3): started from the frame that sees most of them (its axes the
+    world's), then refined by Procrustes averaging over every frame that sees 3 or more
+    (frames that fit worse than ``tol`` mm on average are left out). None when no frame
+    sees 3."""
+    seen = np.isfinite(track).all(axis=-1)
+    count = seen.sum(axis=1)
+    use = count >= 3
+    if not use.any():
+        return None
+    ref = int(np.argmax(count))
+    layout = track[ref].copy()
+    frames = track[use]
+    w = seen[use].astype(np.float64)
+    for _ in range(rounds):
+        known = np.isfinite(layout).all(axis=1)
+        weight = w * known
+        fit = weight.sum(axis=1) >= 3
+        R, t, _ = rigid_fit(np.broadcast_to(layout, frames.shape)[fit], frames[fit], weight[fit])
+        local = np.einsum("fji,fnj->fni", R, frames[fit] - t[:, None])  # R^T (x - t)
+        err = np.linalg.norm(local - layout, axis=-1)
+        good = np.nanmean(np.where(weight[fit] > 0, err, np.nan), axis=1) <= tol
+        if good.sum() < 1:
+            break
+        inlier = np.where((w[fit][good] > 0)[..., None], local[good], np.nan)
+        with np.errstate(invalid="ignore"):
+            new = np.nanmean(inlier, axis=0)
+        layout = np.where(np.isfinite(new), new, layout)
+    if not np.isfinite(layout).all():
+        return None
+    return layout - layout.mean(axis=0)
+
+
+def signature_gap(a: np.ndarray, b: np.ndarray) -> tuple[float, tuple[int, ...]]:
+    """The largest difference (mm) between the pairwise distances of layouts ``a`` and
+    ``b`` (same size) under the marker matching that makes it smallest, and that matching
+    (b's marker for each of a's)."""
+    n = len(a)
+    i, j = np.triu_indices(n, 1)
+    da = np.linalg.norm(a[i] - a[j], axis=1)
+    best, match = np.inf, tuple(range(n))
+    perms = itertools.permutations(range(n)) if n <= 7 else [tuple(np.argsort(
+        np.linalg.norm(b - b.mean(0), axis=1))[np.argsort(np.argsort(
+            np.linalg.norm(a - a.mean(0), axis=1)))])]
+    for p in perms:
+        q = b[list(p)]
+        gap = float(np.abs(da - np.linalg.norm(q[i] - q[j], axis=1)).max())
+        if gap < best:
+            best, match = gap, tuple(p)
+    return best, match
+
+
+def too_alike(bodies: list[RigidBody], tolerance: float = TOLERANCE_MM) -> list[str]:
+    """A warning for each pair of bodies with as many markers whose distances all agree
+    within twice ``tolerance`` (mm) under some marker matching: the solver cannot tell them
+    apart by their signature (only by following them from a frame where they are apart)."""
+    out = []
+    for a, b in itertools.combinations(bodies, 2):
+        if len(a.layout) != len(b.layout):
+            continue
+        gap, match = signature_gap(a.layout, b.layout)
+        if gap < 2.0 * tolerance:
+            i, j = np.triu_indices(len(a.layout), 1)
+            da = a.distances[i, j]
+            db = b.distances[np.array(match)[i], np.array(match)[j]]
+            pairs = ", ".join(f"{x:.1f}/{y:.1f}" for x, y in zip(da, db, strict=True))
+            out.append(f"bodies {a.name} and {b.name} are too alike to tell apart: their "
+                       f"distances differ by {gap:.1f} mm at most (< {2 * tolerance:g}); "
+                       f"{a.name}/{b.name} mm: {pairs}")
+    return out
