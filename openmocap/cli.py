@@ -19,6 +19,7 @@ SLOW_START_S = 5.0
 COMMAND_MODULES: tuple[str, ...] = (
     "openmocap.capture_command", "openmocap.calibration.command", "openmocap.batch_command",
     "openmocap.labels.model_command", "openmocap.repair_command", "openmocap.bodies.command",
+    "openmocap.output.natnet.command",
 )
 """Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
 ``func`` (taking the parsed arguments, returning an exit status) as a default."""

@@ -258,6 +258,12 @@ class NatNetServer:
         with self._cond:
             return list(self.clients)
 
+    def declare(self, names: Sequence[str]) -> None:
+        """Tell the model every marker name now (a take's), before any client asks for it."""
+        self.encoder.declare(names)
+        self._model = self.encoder.model
+        self._model_packet = nn.model_definitions(self._model)
+
     def server_info(self) -> bytes:
         """The server description packet this server answers a connect with."""
         return nn.server_info(data_port=self.data_port, multicast_group=self.multicast_group)
