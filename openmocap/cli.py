@@ -18,8 +18,8 @@ SLOW_START_S = 5.0
 
 COMMAND_MODULES: tuple[str, ...] = (
     "openmocap.capture_command", "openmocap.calibration.command", "openmocap.batch_command",
-    "openmocap.labels.model_command", "openmocap.repair_command", "openmocap.bodies.command",
-    "openmocap.output.natnet.command",
+    "openmocap.labels.model_command", "openmocap.repair_command", "openmocap.take_command",
+    "openmocap.bodies.command", "openmocap.output.natnet.command",
 )
 """Modules that add a subcommand: each has ``add_parser(subparsers)``, which sets
 ``func`` (taking the parsed arguments, returning an exit status) as a default."""
@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     process.add_argument("--bodies", type=Path, default=None, metavar="FILE",
                          help="bodies.toml: solve the rigid bodies, write OUTPUT.bodies.csv "
                          "and name their markers")
+    process.add_argument("--body-smoothing", type=float, default=None, metavar="S",
+                         help="smooth the bodies' poses over S seconds each side (default "
+                         "0.03; 0: the per-frame poses, as streamed live)")
     _settings_arguments(process)
     process.add_argument("--quiet", action="store_true", help="no progress output")
     process.set_defaults(func=_process)
@@ -287,6 +290,7 @@ def _process(args: argparse.Namespace) -> int:
             unnamed=args.unnamed,
             force=args.force,
             bodies=args.bodies,
+            body_smoothing=args.body_smoothing,
         )
         finished()  # the file is in place: a Ctrl-C now would only misreport it
     finally:

@@ -126,6 +126,7 @@ def process_take(
     unnamed: str = "keep",
     force: bool = False,
     bodies: str | Path | None = None,
+    body_smoothing: float | None = None,
 ) -> ProcessResult:
     """Detect, track and reconstruct a take; write its markers.
 
@@ -151,7 +152,9 @@ def process_take(
     (then the result's ``unusable`` says why); an existing output is left untouched.
     ``bodies`` (``--bodies bodies.toml``, SPEC section 7) solves the rigid bodies in every
     frame: their poses go to ``OUT.bodies.csv`` and their markers into the marker file
-    under the bodies' marker names (this makes processing offline too).
+    under the bodies' marker names (this makes processing offline too); ``body_smoothing``
+    (s, default :data:`~openmocap.bodies.table.SMOOTH_S`; 0: the per-frame poses, as
+    streamed live) smooths the poses (:func:`~openmocap.bodies.table.smooth_poses`).
     """
     settings = settings or Settings()
     body_defs = None
@@ -159,6 +162,8 @@ def process_take(
         from openmocap.bodies.model import read_bodies
 
         body_defs = read_bodies(bodies)
+    if body_smoothing is not None and not (np.isfinite(body_smoothing) and body_smoothing >= 0):
+        raise InputError("--body-smoothing", f"must be 0 or more seconds, got {body_smoothing}")
     take = open_take(take_path, rate)
     warnings = list(take.warnings)
     if n_frames is not None and n_frames < 1:
@@ -235,7 +240,7 @@ def process_take(
         skeleton=skeleton, template=labeller_template, fill_gaps=fill_gaps,
         naming=(marker_model, model) if naming else None, unnamed=unnamed, seen_by=seen_by,
         measure=(seen_pois.frames, core.calibration, settings) if naming else None,
-        usable=usable, force=force, bodies=body_defs)
+        usable=usable, force=force, bodies=body_defs, body_smoothing=body_smoothing)
     result.warnings[:0] = warnings
     return result
 
@@ -264,6 +269,7 @@ def write_markers(
     usable: Callable[[np.ndarray], str | None] | None = None,
     force: bool = False,
     bodies: list | None = None,
+    body_smoothing: float | None = None,
 ) -> ProcessResult:
     """The offline end of :func:`process_take`: name from ``template``, fill gaps, write.
 
@@ -278,7 +284,8 @@ def write_markers(
     be written is not usable (None: it is); then nothing is written and
     :class:`~openmocap.errors.UnusableResult` is raised, unless ``force``. ``bodies``
     (RigidBody list): solve them (:mod:`openmocap.bodies.table`), write ``OUT.bodies.csv``
-    and give their markers the bodies' marker names.
+    and give their markers the bodies' marker names; ``body_smoothing`` as in
+    :func:`process_take`.
     """
     labeller_template = template
     warnings: list[str] = []
@@ -307,9 +314,10 @@ def write_markers(
             xyz, residual, seen_by = xyz[:, named], residual[:, named], seen_by[:, named]
     poses = None
     if bodies:
-        from openmocap.bodies.table import relabel, solve_table
+        from openmocap.bodies.table import SMOOTH_S, relabel, smooth_poses, solve_table
 
         poses, assigned = solve_table(bodies, names, xyz * MM_PER_UNIT.get(units, 1.0), rate)
+        poses = smooth_poses(poses, rate, SMOOTH_S if body_smoothing is None else body_smoothing)
         names, (xyz, residual, seen_by) = relabel(bodies, names, assigned, xyz, residual,
                                                   seen_by)
     mask = np.zeros(xyz.shape[:2], bool)

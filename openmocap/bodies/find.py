@@ -127,7 +127,7 @@ def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -
     clusters = _components(rigid)
     found: list[tuple[int, list[list[int]]]] = []
     for cluster in clusters:
-        markers = _merge_fragments(cluster, rigid, median, together, first, seen, merge_tol)
+        markers = _merge_fragments(cluster, rigid, median, together, xyz, merge_tol)
         markers = [m for m in markers if sum(_rigid_partners(m, markers, rigid)) >= 2]
         if len(markers) >= 3:
             found.append((min(int(first[c]) for m in markers for c in m), markers))
@@ -173,18 +173,22 @@ def _components(edges: np.ndarray) -> list[list[int]]:
 
 
 def _merge_fragments(cluster: list[int], rigid: np.ndarray, median: np.ndarray,
-                     together: np.ndarray, first: np.ndarray, seen: np.ndarray, tol: float
-                     ) -> list[list[int]]:
-    """The cluster's columns grouped by marker: a column joins a group it is never seen
-    with (2 frames at most) whose distances to at least 2 common rigid partners are its
-    own, within ``tol`` mm; the longest columns first."""
+                     together: np.ndarray, xyz: np.ndarray, tol: float) -> list[list[int]]:
+    """The cluster's columns grouped by marker: a column joins a group whose distances to
+    at least 2 common rigid partners are its own, within ``tol`` mm, and that it is seen
+    with in few frames (2, or a quarter of the shorter one's: a track that started again
+    before the old one ended, one of the two astray), or only at the same place (within
+    ``tol``); the longest columns first."""
+    seen = np.isfinite(xyz).all(axis=-1)
     counts = seen[:, cluster].sum(axis=0)
+    count = dict(zip(cluster, counts.tolist(), strict=True))
     order = [cluster[i] for i in np.argsort(-counts, kind="stable")]
     groups: list[list[int]] = []
     for c in order:
         best, best_err = None, np.inf
         for g, members in enumerate(groups):
-            if together[c, members].max() > 2:
+            allowed = max(2.0, 0.25 * min(count[c], min(count[m] for m in members)))
+            if together[c, members].max() > allowed and not _same_place(xyz, c, members, tol):
                 continue
             errs = []
             for p in cluster:
@@ -200,6 +204,14 @@ def _merge_fragments(cluster: list[int], rigid: np.ndarray, median: np.ndarray,
         else:
             groups[best].append(c)
     return groups
+
+
+def _same_place(xyz: np.ndarray, c: int, members: list[int], tol: float) -> bool:
+    """Column ``c`` lies within ``tol`` mm of every column of ``members`` wherever both are
+    seen."""
+    d = np.linalg.norm(xyz[:, members] - xyz[:, c:c + 1], axis=-1)
+    both = np.isfinite(d)
+    return bool(both.any() and (d[both] <= tol).all())
 
 
 def _rigid_partners(marker: list[int], markers: list[list[int]], rigid: np.ndarray

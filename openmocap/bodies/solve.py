@@ -179,6 +179,25 @@ class BodySolver:
         Rb, tb, res, m = self._fit_matched(pts, bodies, m)
         sig = self._signature_ok(pts, bodies, m)
         good = (res <= self.max_residual) & sig & ((m >= 0).sum(axis=1) >= 3)
+        # A failed body with 4 or more markers: one of them may be astray (a merge, a ghost
+        # taken for it); without the one farthest from its fitted place, try again.
+        retry = ~good & ((m >= 0).sum(axis=1) >= 4)
+        while retry.any():
+            k = np.flatnonzero(retry)
+            Rk, tk, _ = rigid_fit(self._layout[bodies[k]], np.where(
+                (m[k] >= 0)[..., None], pts[np.maximum(m[k], 0)], np.nan),
+                (m[k] >= 0).astype(np.float64))
+            fitted = np.einsum("bij,bnj->bni", Rk, self._layout[bodies[k]]) + tk[:, None]
+            err = np.linalg.norm(fitted - pts[np.maximum(m[k], 0)], axis=-1)
+            worst = np.argmax(np.where(m[k] >= 0, err, -1.0), axis=1)
+            m[k, worst] = -1
+            R2, t2, r2, m2 = self._fit_matched(pts, bodies[k], m[k])
+            ok2 = (r2 <= self.max_residual) & self._signature_ok(pts, bodies[k], m2) & (
+                (m2 >= 0).sum(axis=1) >= 3)
+            m[k] = m2
+            Rb[k], tb[k], res[k] = R2, t2, r2
+            good[k] = ok2
+            retry = ~good & ((m >= 0).sum(axis=1) >= 4)
         match[bodies] = np.where(good[:, None], m, -1)
         R[bodies[good]], t[bodies[good]] = Rb[good], tb[good]
         residual[bodies[good]] = res[good]

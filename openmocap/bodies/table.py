@@ -3,13 +3,17 @@ markers as named columns (``process --bodies``)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from openmocap.bodies.model import RigidBody
 from openmocap.bodies.solve import BodySolver
 from openmocap.labels.names import is_unnamed
+
+SMOOTH_S = 0.03
+"""Default half-window of :func:`smooth_poses`, s (3 frames each side at 100 Hz)."""
 
 
 @dataclass
@@ -78,3 +82,72 @@ def relabel(bodies: list[RigidBody], names: list[str], assigned: np.ndarray,
             new[left[:, j], k + i] = table[left[:, j], j]
         out.append(new)
     return out_names, out
+
+
+
+def smooth_poses(poses: TablePoses, rate: float, seconds: float = SMOOTH_S) -> TablePoses:
+    """The poses smoothed offline: each tracked frame's position and rotation replaced by a
+    local quadratic fit (Savitzky-Golay) over the tracked frames within ``seconds`` on
+    either side, in the same tracked run (never across an untracked frame; a line near a
+    run's ends, the pose itself when the run is shorter than 3 frames). The rotation is
+    fitted as the rotation vectors relative to the frame's own. ``seconds`` 0: unchanged.
+
+    Per-frame solving noise is white (independent from frame to frame), so a 7-frame
+    quadratic fit divides its standard deviation by about 1.7, and follows a motion of
+    constant acceleration (linear or angular) exactly.
+    """
+    h = int(round(seconds * rate))
+    if h < 1:
+        return poses
+    n_frames, n_bodies = poses.tracked.shape
+    offsets = np.arange(-h, h + 1)
+    position = poses.position.copy()
+    quaternion = poses.quaternion.copy()
+    frames = np.arange(n_frames)
+    idx = frames[:, None] + offsets[None]
+    inside = (idx >= 0) & (idx < n_frames)
+    idx = np.clip(idx, 0, n_frames - 1)
+    for b in range(n_bodies):
+        tracked = poses.tracked[:, b]
+        if tracked.sum() < 3:
+            continue
+        run = np.cumsum(~tracked)
+        use = inside & tracked[idx] & (run[idx] == run[:, None]) & tracked[:, None]
+        weights = _weights(use, offsets)
+        rows = np.flatnonzero(tracked)
+        w = weights[rows]
+        position[rows, b] = np.einsum("fk,fki->fi", w,
+                                     np.nan_to_num(poses.position[idx[rows], b]))
+        own = Rotation.from_quat(poses.quaternion[rows, b])
+        rel = np.zeros((len(rows), len(offsets), 3))
+        for k in range(len(offsets)):
+            ok = use[rows, k]
+            if ok.any():
+                other = Rotation.from_quat(poses.quaternion[idx[rows[ok], k], b])
+                rel[ok, k] = (own[ok].inv() * other).as_rotvec()
+        delta = np.einsum("fk,fki->fi", w, rel)
+        quaternion[rows, b] = (own * Rotation.from_rotvec(delta)).as_quat()
+    return replace(poses, position=position, quaternion=quaternion)
+
+
+def _weights(use: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(F, K) weights of a least-squares polynomial's value at offset 0, fitted to the
+    offsets ``use`` marks: quadratic with 5 or more, a line with 3 or 4, else the frame
+    itself."""
+    out = np.zeros(use.shape)
+    patterns, inverse = np.unique(use, axis=0, return_inverse=True)
+    centre = int(np.flatnonzero(offsets == 0)[0])
+    for p, pattern in enumerate(patterns):
+        n = int(pattern.sum())
+        w = np.zeros(len(offsets))
+        if not pattern[centre]:
+            pass
+        elif n < 3:
+            w[centre] = 1.0
+        else:
+            degree = 2 if n >= 5 else 1
+            k = offsets[pattern].astype(np.float64)
+            A = np.vander(k, degree + 1, increasing=True)
+            w[pattern] = np.linalg.pinv(A)[0]
+        out[inverse.reshape(-1) == p] = w
+    return out
