@@ -16,14 +16,19 @@ Two UDP sockets:
   unicast), or, opt-in, to one multicast group (then the socket binds an ephemeral port,
   so that local clients may bind the data port to listen).
 
-Sending never blocks the capture: :meth:`NatNetServer.submit` puts the frame in a
-bounded queue and returns; a sender thread encodes it and sends it with a non-blocking
-socket. When the queue is full the oldest waiting frame is dropped (counted); a send the
+Sending never blocks the capture: the data socket is non-blocking, and a send the
 kernel refuses (a client whose socket buffer is full, an unreachable address) is counted
-and skipped. A take served "as fast as clients can take them" (``paced``) waits instead
-for the clients' keep-alives: each NatNet client sends one after each packet it reads, so
-each connected client has a few frames of credit, refilled by what it sends; a client
-silent for :data:`PACE_SILENCE_S` is not waited for.
+and skipped, never waited for. :meth:`NatNetServer.submit` sends the frame at once, from
+the capture's thread (encoding 50 markers and 3 bodies takes ~0.2 ms), when no frame is
+waiting and the sender thread is idle (``inline``, the default: a hand-over to another
+thread costs milliseconds of waiting for the interpreter lock while a live pipeline
+runs); otherwise it puts the frame in a bounded queue that a sender thread empties.
+When the queue is full the oldest waiting frame is dropped (counted).
+
+A take served "as fast as clients can take them" (``paced``) waits instead for the
+clients' keep-alives: each NatNet client sends one after each packet it reads, so each
+connected client has a few frames of credit, refilled by what it sends; a client silent
+for :data:`PACE_SILENCE_S` is not waited for.
 """
 
 from __future__ import annotations
@@ -161,7 +166,8 @@ class NatNetServer:
                  command_port: int = DEFAULT_COMMAND_PORT, data_port: int = DEFAULT_DATA_PORT,
                  multicast_group: str | None = None, multicast_interface: str | None = None,
                  multicast_ttl: int = 1, queue_frames: int = QUEUE_FRAMES,
-                 client_timeout: float = CLIENT_TIMEOUT_S, paced: bool = False) -> None:
+                 client_timeout: float = CLIENT_TIMEOUT_S, paced: bool = False,
+                 inline: bool = True) -> None:
         for flag, port in (("--port-command", command_port), ("--port-data", data_port)):
             if not 0 <= port < 65536:
                 raise InputError(flag, f"must be 0-65535, got {port}")
@@ -177,8 +183,15 @@ class NatNetServer:
         self.multicast_ttl = int(multicast_ttl)
         self.client_timeout = float(client_timeout)
         self.paced = paced
+        self.inline = inline
+        self._send_lock = threading.Lock()
         self.stats = ServerStats()
         self.latency = LatencyStats()
+        """Per frame: from its arrival (camera data reaching the host) to its last packet
+        leaving the socket."""
+        self.serve_latency = LatencyStats()
+        """Per frame: from its submission (markers and poses ready) to its last packet
+        leaving the socket -- the server's own part of :attr:`latency`."""
         self.clients: dict[tuple[str, int], Client] = {}
         self._cond = threading.Condition()
         self._queue: queue.Queue = queue.Queue(maxsize=queue_frames)
@@ -277,6 +290,13 @@ class NatNetServer:
             return
         self.stats.submitted += 1
         if not self.paced:
+            if self.inline and self._queue.empty() and self._send_lock.acquire(blocking=False):
+                try:  # nothing waits and the sender is idle: send now, from here
+                    if self._queue.empty():
+                        self._send(frame)
+                        return
+                finally:
+                    self._send_lock.release()
             self._put_dropping_oldest(frame)
             return
         self._wait_for_credit()
@@ -321,47 +341,53 @@ class NatNetServer:
                         self.stats.dropped += 1
 
     def _send_frames(self) -> None:
-        data = self._data
-        assert data is not None
         while True:
             item = self._queue.get()
             if item is _STOP:
                 return
+            with self._send_lock:
+                self._send(item)
+
+    def _send(self, item: Frame) -> None:
+        """Encode ``item`` and send it to every destination (hold :attr:`_send_lock`)."""
+        data = self._data
+        assert data is not None
+        try:
+            packet = self.encoder.encode(
+                item.index, item.names, item.xyz, poses=item.poses, assigned=item.assigned,
+                timestamp=item.timestamp, mid_exposure=_ticks(item.arrival, item.submitted),
+                received=_ticks(item.arrival, item.submitted))
+        except nn.PacketError:
+            self.stats.too_large += 1
+            return
+        if self.encoder.model is not self._model:  # new named markers: a new model
+            self._model = self.encoder.model
+            self._model_packet = nn.model_definitions(self._model)
+        self._last_frame = bytes(packet)
+        sent = 0
+        for address in self.destinations():
+            nn.stamp_transmit(packet, time.monotonic_ns())
             try:
-                packet = self.encoder.encode(
-                    item.index, item.names, item.xyz, poses=item.poses, assigned=item.assigned,
-                    timestamp=item.timestamp,
-                    mid_exposure=_ticks(item.arrival, item.submitted),
-                    received=_ticks(item.arrival, item.submitted))
-            except nn.PacketError:
-                self.stats.too_large += 1
-                continue
-            if self.encoder.model is not self._model:  # new named markers: a new model
-                self._model = self.encoder.model
-                self._model_packet = nn.model_definitions(self._model)
-            self._last_frame = bytes(packet)
-            sent = 0
-            for address in self.destinations():
-                nn.stamp_transmit(packet, time.monotonic_ns())
-                try:
-                    data.sendto(packet, address)
-                except OSError:  # a full socket buffer, an unreachable client: skip it
-                    self.stats.refused += 1
-                    with self._cond:
-                        client = self.clients.get(address)
-                        if client is not None:
-                            client.refused += 1
-                    continue
-                sent += 1
+                data.sendto(packet, address)
+            except OSError:  # a full socket buffer, an unreachable client: skip it
+                self.stats.refused += 1
                 with self._cond:
                     client = self.clients.get(address)
                     if client is not None:
-                        client.sent += 1
-            self.stats.packets_sent += sent
-            if sent:
-                self.stats.frames_sent += 1
-                arrival = item.submitted if math.isnan(item.arrival) else item.arrival
-                self.latency.add(time.monotonic() - arrival)
+                        client.refused += 1
+                continue
+            sent += 1
+            with self._cond:
+                client = self.clients.get(address)
+                if client is not None:
+                    client.sent += 1
+        self.stats.packets_sent += sent
+        if sent:
+            self.stats.frames_sent += 1
+            now = time.monotonic()
+            arrival = item.submitted if math.isnan(item.arrival) else item.arrival
+            self.latency.add(now - arrival)
+            self.serve_latency.add(now - item.submitted)
 
     # commands ---------------------------------------------------------------------------
 
