@@ -84,6 +84,9 @@ def add_parser(subparsers: Any) -> None:
                          help="v100: USB product id to use, repeatable (default: any "
                               "NaturalPoint camera)")
     capture.add_argument("--quiet", action="store_true", help="no progress or summary output")
+    from openmocap.output.natnet.command import add_natnet_arguments
+
+    add_natnet_arguments(capture)  # capture --natnet: serve the live markers and bodies
     capture.set_defaults(func=run_capture)
 
     probe = subparsers.add_parser(
@@ -312,6 +315,9 @@ def run_capture(args: argparse.Namespace) -> int:
             "will be written (the frames are recorded)")
         live = False
     created = not out.exists()
+    from openmocap.output.natnet.command import CaptureNatNet
+
+    natnet = CaptureNatNet(args)
     try:
         recorder = TakeRecorder(out, {c.name: tuple(c.size) for c in rig.cameras}, rate,
                                 fmt=args.format, png_compression=args.png_compression,
@@ -331,8 +337,10 @@ def run_capture(args: argparse.Namespace) -> int:
                         str(args.calibration or "the synthetic rig"),
                         str(args.labels or "the synthetic rig"))
             warm_up(core.settings, rig.cameras)
+        natnet.open(rig.calibration, rate, live)
         recorder.open()
     except BaseException:
+        natnet.close()
         rig.close()
         if bar is not None:
             bar.close()
@@ -360,7 +368,7 @@ def run_capture(args: argparse.Namespace) -> int:
                     TRCWriter(trc_path, core.names, rate, rig.calibration.units), capture.feed,
                     publish_empty=False)
                 try:
-                    core.run([writer], keep_partial=True)
+                    core.run([*natnet.sinks(capture.feed), writer], keep_partial=True)
                 except Exception as err:  # the recording goes on without the live pipeline
                     live_error = f"{type(err).__name__}: {err}"
                     capture.event(f"capture: the live pipeline failed ({live_error}); "
@@ -369,6 +377,7 @@ def run_capture(args: argparse.Namespace) -> int:
                 pass
         finally:
             report = capture.finish()
+            natnet.close(say)
             if bar is not None:
                 bar.close()
             write_report(out / SUMMARY_FILE, report)

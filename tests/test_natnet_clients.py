@@ -232,3 +232,51 @@ def test_a_port_in_use_is_one_line_naming_it(body_take, capsys) -> None:
             err = capsys.readouterr().err
             assert status == 2
             assert err.count("\n") == 1 and f"{flag} {port}" in err and "in use" in err, err
+
+
+def test_capture_natnet_serves_the_live_markers(tmp_path) -> None:
+    """``capture --natnet`` on the synthetic rig: a client connecting while it films gets
+    the model (the rig's labelled markers) and the frames in order."""
+    from openmocap.output.natnet import protocol as nn
+
+    ports = free_udp_ports(2)
+    child = subprocess.Popen(
+        [sys.executable, "-m", "openmocap", "capture", "--source", "synthetic", "--cameras",
+         "4", "--duration", "4", "--quiet", "-o", str(tmp_path / "take"), "--natnet",
+         "--host", LOOPBACK, "--port-command", str(ports[0]), "--port-data", str(ports[1])],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = (LOOPBACK, ports[0])
+    frames: list[int] = []
+    model = None
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind((LOOPBACK, 0))
+            sock.settimeout(0.2)
+            for _ in range(int(WAIT_S / 0.2)):  # ping until the capture serves
+                sock.sendto(nn.message(nn.NAT_CONNECT, b"Ping\0"), server)
+                with contextlib.suppress(TimeoutError):
+                    if sock.recv(65536)[:2] == struct_id(nn.NAT_SERVERINFO):
+                        break
+            sock.settimeout(WAIT_S)
+            while len(frames) < 30:
+                packet = sock.recv(65536)
+                if packet[:2] == struct_id(nn.NAT_FRAMEOFDATA):
+                    frames.append(nn.frame_stamps(packet)[0])
+                    if model is None:
+                        sock.sendto(nn.message(nn.NAT_REQUEST_MODELDEF), server)
+                elif packet[:2] == struct_id(nn.NAT_MODELDEF):
+                    model = natnet.DataDescriptions.read_from_buffer(
+                        natnet.packet_buffer.PacketBuffer(packet[4:]), natnet.Version(4, 1))
+                sock.sendto(nn.message(nn.NAT_KEEPALIVE), server)
+        assert child.wait(WAIT_S * 2) == 0
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert frames == sorted(frames) and len(set(frames)) == len(frames)
+    assert model is not None and model.marker_sets[0].name == "all"
+    assert len(model.marker_sets[0].marker_names) > 10  # the walk's labelled markers
+
+
+def struct_id(kind: int) -> bytes:
+    return kind.to_bytes(2, "little")

@@ -372,3 +372,41 @@ def _stream_live(args: argparse.Namespace, say: Callable[[str], None]) -> int:
         rig.close()
     say(summary(server))
     return EXIT_OK
+
+
+class CaptureNatNet:
+    """``capture --natnet``: a NatNet server fed by the live pipeline, beside the live TRC
+    (nothing when ``args.natnet`` is not given). :meth:`open` starts it."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.server: NatNetServer | None = None
+        self.solver = None
+        self.rate = 100.0
+        self.mm = 1.0
+
+    def open(self, calibration: Any, rate: float, live: bool) -> None:
+        """Start the server (if ``--natnet``): ``live`` says the live pipeline runs."""
+        if not getattr(self.args, "natnet", False):
+            return
+        if not live:
+            raise InputError("--natnet", "needs the live pipeline: a calibration, 2 or more "
+                                         "cameras, and no --no-live")
+        self.rate = float(rate)
+        self.mm = MM_PER_UNIT.get(calibration.units, 1.0)
+        self.args.rate = self.rate
+        self.server, self.solver = open_server(self.args, self.mm / 1000.0)
+
+    def sinks(self, feed: Any) -> list[MarkerSink]:
+        """The sink to put before the live TRC's writer (which takes the feed's groups)."""
+        if self.server is None:
+            return []
+        return [NatNetSink(self.server, self.rate, self.solver, self.mm, feed)]
+
+    def close(self, say: Callable[[str], None] | None = None) -> None:
+        if self.server is None:
+            return
+        self.server.close(timeout=2.0)
+        if say is not None:
+            say(summary(self.server))
+        self.server = None
