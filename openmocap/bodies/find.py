@@ -130,25 +130,81 @@ def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -
         markers = _merge_fragments(cluster, rigid, median, together, xyz, merge_tol)
         markers = [m for m in markers if sum(_rigid_partners(m, markers, rigid)) >= 2]
         if len(markers) >= 3:
+            markers = _absorb(markers, xyz, merge_tol)
+        if markers is not None and len(markers) >= 3:
             found.append((min(int(first[c]) for m in markers for c in m), markers))
     found.sort(key=lambda f: f[0])
     bodies, columns = [], []
     for k, (_, markers) in enumerate(found):
-        track = np.full((len(xyz), len(markers), 3), np.nan)
-        for j, cols in enumerate(sorted(markers, key=lambda m: min(first[m]))):
-            for c in cols:
-                fill = seen[:, c] & ~np.isfinite(track[:, j]).all(axis=1)
-                track[fill, j] = xyz[fill, c]
-        layout = body_layout(track, merge_tol)
+        markers = sorted(markers, key=lambda m: min(first[m]))
+        layout = body_layout(_track(xyz, markers), merge_tol)
         if layout is None:
             continue
         name = f"body{len(bodies) + 1}"
         bodies.append(RigidBody(name, len(bodies) + 1, layout,
                                 tuple(f"{name}_{j + 1}" for j in range(len(layout))),
                                 np.zeros(3)))
-        columns.append([list(m) for m in sorted(markers, key=lambda m: min(first[m]))])
+        columns.append([list(m) for m in markers])
         del k
     return FoundBodies(bodies, columns, noise, threshold, too_alike(bodies, tolerance))
+
+
+def _track(xyz: np.ndarray, markers: list[list[int]]) -> np.ndarray:
+    """(F, N, 3): each marker's samples, from the first of its columns that has one."""
+    seen = np.isfinite(xyz).all(axis=-1)
+    track = np.full((len(xyz), len(markers), 3), np.nan)
+    for j, cols in enumerate(markers):
+        for c in cols:
+            fill = seen[:, c] & ~np.isfinite(track[:, j]).all(axis=1)
+            track[fill, j] = xyz[fill, c]
+    return track
+
+
+def _absorb(markers: list[list[int]], xyz: np.ndarray, tol: float) -> list[list[int]] | None:
+    """The markers of a cluster, the short ones checked in the frame of the long ones.
+
+    The markers seen in a quarter as many frames as the most seen one at least (3 or more
+    of them) make the core; each other marker is brought into the core's body frame in the
+    frames that see it with 3 core markers: one that stays put (within ``tol`` mm) is
+    merged with the core marker at that place (when seldom seen with it), or kept as a
+    marker of its own; one that does not stay put is dropped. None: no core."""
+    seen = np.isfinite(xyz).all(axis=-1)
+    counts = np.array([seen[:, m].any(axis=1).sum() for m in markers])
+    is_core = counts >= 0.25 * counts.max()
+    core = [m for m, c in zip(markers, is_core, strict=True) if c]
+    if len(core) < 3:
+        return None
+    rest = [m for m, c in zip(markers, is_core, strict=True) if not c]
+    if not rest:
+        return markers
+    track = _track(xyz, core)
+    layout = body_layout(track, tol)
+    if layout is None:
+        return None
+    shown = np.isfinite(track).all(axis=-1)
+    frames = np.flatnonzero(shown.sum(axis=1) >= 3)
+    if not len(frames):
+        return core
+    R, t, _ = rigid_fit(np.broadcast_to(layout, track[frames].shape), track[frames],
+                        shown[frames].astype(np.float64))
+    out = [list(m) for m in core]
+    for m in rest:
+        sample = _track(xyz, [m])[frames, 0]
+        ok = np.isfinite(sample).all(axis=1)
+        if ok.sum() < 5:
+            continue
+        local = np.einsum("fji,fj->fi", R[ok], sample[ok] - t[ok])
+        place = np.median(local, axis=0)
+        if np.median(np.linalg.norm(local - place, axis=1)) > tol:
+            continue  # not rigid with the core
+        near = np.linalg.norm(layout - place, axis=1)
+        j = int(np.argmin(near))
+        overlap = int((seen[:, m].any(axis=1) & shown[:, j]).sum())
+        if near[j] <= tol and overlap <= max(2.0, 0.25 * ok.sum()):
+            out[j] += m
+        elif near.min() > 2 * tol:
+            out.append(list(m))
+    return out
 
 
 def _components(edges: np.ndarray) -> list[list[int]]:
@@ -174,42 +230,66 @@ def _components(edges: np.ndarray) -> list[list[int]]:
 
 def _merge_fragments(cluster: list[int], rigid: np.ndarray, median: np.ndarray,
                      together: np.ndarray, xyz: np.ndarray, tol: float) -> list[list[int]]:
-    """The cluster's columns grouped by marker: a column joins a group whose distances to
-    at least 2 common rigid partners are its own, within ``tol`` mm, and that it is seen
-    with in few frames (2, or a quarter of the shorter one's: a track that started again
-    before the old one ended, one of the two astray), or only at the same place (within
-    ``tol``); the longest columns first."""
+    """The cluster's columns grouped by marker. Starting from one group per column, two
+    groups merge when their distances to at least 2 other groups agree within ``tol`` mm
+    and they are seen together in few frames (2, or a quarter of the shorter one's: a track
+    that started again before the old one ended, one of the two astray) or only at the
+    same place (within ``tol``); the best agreeing pair first, until none is left."""
     seen = np.isfinite(xyz).all(axis=-1)
-    counts = seen[:, cluster].sum(axis=0)
-    count = dict(zip(cluster, counts.tolist(), strict=True))
-    order = [cluster[i] for i in np.argsort(-counts, kind="stable")]
-    groups: list[list[int]] = []
-    for c in order:
+    groups = [[c] for c in cluster]
+    while len(groups) > 2:
+        k = len(groups)
+        dist = np.full((k, k), np.nan)
+        for a in range(k):
+            for b in range(a + 1, k):
+                pairs = rigid[np.ix_(groups[a], groups[b])]
+                if pairs.any():
+                    dist[a, b] = dist[b, a] = median[np.ix_(groups[a], groups[b])][pairs].mean()
+        frames = [seen[:, g].any(axis=1) for g in groups]
         best, best_err = None, np.inf
-        for g, members in enumerate(groups):
-            allowed = max(2.0, 0.25 * min(count[c], min(count[m] for m in members)))
-            if together[c, members].max() > allowed and not _same_place(xyz, c, members, tol):
-                continue
-            errs = []
-            for p in cluster:
-                if p in members or p == c or not rigid[c, p]:
+        single = []  # pairs that agree on one common partner only
+        for a in range(k):
+            for b in range(a + 1, k):
+                common = np.isfinite(dist[a]) & np.isfinite(dist[b])
+                common[[a, b]] = False
+                if not common.any():
                     continue
-                ref = [median[m, p] for m in members if rigid[m, p]]
-                if ref:
-                    errs.append(abs(median[c, p] - float(np.mean(ref))))
-            if len(errs) >= 2 and max(errs) <= tol and max(errs) < best_err:
-                best, best_err = g, max(errs)
+                err = float(np.abs(dist[a, common] - dist[b, common]).max())
+                if err > tol or (common.sum() >= 2 and err >= best_err):
+                    continue
+                overlap = int((frames[a] & frames[b]).sum())
+                allowed = max(2.0, 0.25 * min(frames[a].sum(), frames[b].sum()))
+                if overlap > allowed and not _same_place(xyz, groups[a], groups[b], tol):
+                    continue
+                if common.sum() >= 2:
+                    best, best_err = [(a, b)], err
+                else:
+                    single.append((a, b, err))
         if best is None:
-            groups.append([c])
-        else:
-            groups[best].append(c)
+            # Several markers' tracks broke at once: a pair of them before (a, c) and after
+            # (b, d) agree on their common partner and on the distance between the two.
+            for (a, b, e1), (c, d, e2) in itertools.combinations(single, 2):
+                if len({a, b, c, d}) < 4 or not (np.isfinite(dist[a, c])
+                                                and np.isfinite(dist[b, d])):
+                    continue
+                err = max(e1, e2, abs(dist[a, c] - dist[b, d]))
+                if err <= tol and err < best_err:
+                    best, best_err = [(a, b), (c, d)], err
+        if best is None:
+            break
+        drop = []
+        for a, b in best:
+            groups[a] = groups[a] + groups[b]
+            drop.append(b)
+        for b in sorted(drop, reverse=True):
+            del groups[b]
     return groups
 
 
-def _same_place(xyz: np.ndarray, c: int, members: list[int], tol: float) -> bool:
-    """Column ``c`` lies within ``tol`` mm of every column of ``members`` wherever both are
-    seen."""
-    d = np.linalg.norm(xyz[:, members] - xyz[:, c:c + 1], axis=-1)
+def _same_place(xyz: np.ndarray, one: list[int], other: list[int], tol: float) -> bool:
+    """Every column of ``one`` lies within ``tol`` mm of every column of ``other`` wherever
+    both are seen."""
+    d = np.linalg.norm(xyz[:, one][:, :, None] - xyz[:, other][:, None], axis=-1)
     both = np.isfinite(d)
     return bool(both.any() and (d[both] <= tol).all())
 
@@ -241,12 +321,14 @@ def body_layout(track: np.ndarray, tol: float, rounds: int = 4) -> np.ndarray | 
         R, t, _ = rigid_fit(np.broadcast_to(layout, frames.shape)[fit], frames[fit], weight[fit])
         local = np.einsum("fji,fnj->fni", R, frames[fit] - t[:, None])  # R^T (x - t)
         err = np.linalg.norm(local - layout, axis=-1)
-        good = np.nanmean(np.where(weight[fit] > 0, err, np.nan), axis=1) <= tol
+        used = weight[fit] > 0
+        good = np.where(used, err, 0.0).sum(axis=1) <= tol * used.sum(axis=1)
         if good.sum() < 1:
             break
-        inlier = np.where((w[fit][good] > 0)[..., None], local[good], np.nan)
-        with np.errstate(invalid="ignore"):
-            new = np.nanmean(inlier, axis=0)
+        inlier = (w[fit][good] > 0)[..., None]
+        total = np.where(inlier, local[good], 0.0).sum(axis=0)
+        count = inlier.sum(axis=0)
+        new = np.where(count > 0, total / np.maximum(count, 1), np.nan)
         layout = np.where(np.isfinite(new), new, layout)
     if not np.isfinite(layout).all():
         return None

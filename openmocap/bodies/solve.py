@@ -224,8 +224,7 @@ class BodySolver:
             if not drop.any():
                 break
             m[np.flatnonzero(drop), worst[drop]] = -1
-        with np.errstate(invalid="ignore"):
-            res = np.nanmean(np.where(seen, err, np.nan), axis=1)
+        res = np.where(seen, err, 0.0).sum(axis=1) / np.maximum(count, 1)
         return Rb, tb, np.where(count >= 3, res, np.inf), m
 
     def _signature_ok(self, pts: np.ndarray, bodies: np.ndarray, m: np.ndarray) -> np.ndarray:
