@@ -4,11 +4,18 @@ Each frame goes out as one OSC bundle (time tag "immediately") holding::
 
     /openmocap/frame  INDEX(int) TIME(float, s; -1 if unknown) COUNT(int)
     /openmocap/marker NAME(str) X(float) Y(float) Z(float)     one per marker seen
+    /openmocap/body   NAME(str) ID(int) X Y Z(float, mm) QX QY QZ QW(float)
+                      RESIDUAL(float, mm) MARKERS(int) TRACKED(int, 1 or 0)
+                                                             one per rigid body, if any
 
 Coordinates are in the calibration's units (mm by default), world axes (Z
-up); markers missing in the frame are not sent. A receiver that handles the
-messages one by one needs nothing else: OSC servers (python-osc's among them)
-dispatch a bundle's messages in order.
+up); markers missing in the frame are not sent. Rigid bodies (``poses``, a
+:class:`~openmocap.bodies.model.BodyPoses`) come after the markers, every defined body
+in every frame: the pivot's position in mm, the rotation body -> world (scalar last),
+the mean marker residual and the number of markers used; a body not tracked is sent
+with ``TRACKED`` 0, at the origin with the identity rotation and residual 0. A receiver
+that handles the messages one by one needs nothing else: OSC servers (python-osc's among
+them) dispatch a bundle's messages in order.
 
 :class:`OSCStreamer` is a ``Core.run`` ``on_frame(i, markers, views)``
 callback that never blocks: it puts the frame in a small bounded queue and
@@ -39,6 +46,11 @@ from openmocap.types import CameraView, Markers3D
 DEFAULT_HOST = "localhost"
 DEFAULT_PORT = 9000
 QUEUE_FRAMES = 8
+_BODY_VALUES = np.dtype([("id", ">i4"), ("pose", ">f4", (8,)), ("markers", ">i4"),
+                         ("tracked", ">i4")])
+"""A body message's arguments after its name: id, x y z qx qy qz qw residual, markers,
+tracked (big-endian, as OSC)."""
+_BODY_BYTES = _BODY_VALUES.itemsize
 _STOP = object()
 
 
@@ -52,10 +64,29 @@ class StreamStats:
     failed: int = 0
 
 
+def _pose_rows(poses) -> list[tuple]:  # noqa: ANN001 - a BodyPoses or None
+    """Per body: name, id, x, y, z, qx, qy, qz, qw, residual, markers, tracked (an
+    untracked body at the origin, identity rotation, residual 0)."""
+    if poses is None:
+        return []
+    tracked = np.asarray(poses.tracked, bool)
+    position = np.where(tracked[:, None], np.asarray(poses.position, np.float64), 0.0)
+    quaternion = np.where(tracked[:, None], np.asarray(poses.quaternion, np.float64),
+                          [0.0, 0.0, 0.0, 1.0])
+    residual = np.where(tracked, np.asarray(poses.residual, np.float64), 0.0)
+    return [(name, int(i), *p, *q, float(r), int(m), int(t)) for name, i, p, q, r, m, t in zip(
+        poses.names, np.asarray(poses.ids).tolist(), position.tolist(), quaternion.tolist(),
+        residual.tolist(), np.asarray(poses.markers).tolist(), tracked.tolist(), strict=True)]
+
+
+_BODY_TYPES = "si" + "f" * 8 + "ii"
+
+
 def frame_bundle(index: int, time: float, names: list[str], xyz: np.ndarray,
-                 prefix: str = "/openmocap"):  # -> OscBundle
+                 prefix: str = "/openmocap", poses=None):  # noqa: ANN001 # -> OscBundle
     """The OSC bundle of one frame, built message by message with python-osc: ``xyz``
-    (m, 3), NaN rows are left out. (:class:`FrameEncoder` makes the same bytes faster.)"""
+    (m, 3), NaN rows are left out; ``poses`` a BodyPoses (None: no bodies).
+    (:class:`FrameEncoder` makes the same bytes faster.)"""
     seen = np.flatnonzero(np.isfinite(xyz).all(axis=1))
     bundle = OscBundleBuilder(IMMEDIATELY)
     frame = OscMessageBuilder(f"{prefix}/frame")
@@ -69,6 +100,11 @@ def frame_bundle(index: int, time: float, names: list[str], xyz: np.ndarray,
         message.add_arg(names[k], OscMessageBuilder.ARG_TYPE_STRING)
         for value in (x, y, z):
             message.add_arg(value, OscMessageBuilder.ARG_TYPE_FLOAT)
+        bundle.add_content(message.build())
+    for row in _pose_rows(poses):
+        message = OscMessageBuilder(f"{prefix}/body")
+        for kind, value in zip(_BODY_TYPES, row, strict=True):
+            message.add_arg(value, kind)
         bundle.add_content(message.build())
     return bundle.build()
 
@@ -99,6 +135,7 @@ class FrameEncoder:
         self._frame_head = struct.pack(">i", len(dgram)) + dgram[:-12]
         self._bundle_head = OscBundleBuilder(IMMEDIATELY).build().dgram
         self._markers: dict[str, bytes] = {}
+        self._bodies: dict[str, bytes] = {}
 
     def _marker_head(self, name: str) -> bytes:
         head = self._markers.get(name)
@@ -111,8 +148,20 @@ class FrameEncoder:
             head = self._markers[name] = struct.pack(">i", len(dgram)) + dgram[:-12]
         return head
 
-    def encode(self, index: int, time: float, names: list[str], xyz: np.ndarray) -> bytes:
-        """The datagram of one frame: ``xyz`` (m, 3), NaN rows are left out."""
+    def _body_head(self, name: str) -> bytes:
+        head = self._bodies.get(name)
+        if head is None:
+            message = OscMessageBuilder(f"{self.prefix}/body")
+            for kind, value in zip(_BODY_TYPES, (name, 0, *[0.0] * 8, 0, 0), strict=True):
+                message.add_arg(value, kind)
+            dgram = message.build().dgram
+            head = self._bodies[name] = struct.pack(">i", len(dgram)) + dgram[:-_BODY_BYTES]
+        return head
+
+    def encode(self, index: int, time: float, names: list[str], xyz: np.ndarray,
+               poses=None) -> bytes:  # noqa: ANN001 - a BodyPoses or None
+        """The datagram of one frame: ``xyz`` (m, 3), NaN rows are left out; ``poses`` a
+        BodyPoses (None: no bodies)."""
         xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
         seen = np.flatnonzero(np.isfinite(xyz).all(axis=1))
         floats = xyz[seen].astype(">f4").tobytes()
@@ -121,6 +170,17 @@ class FrameEncoder:
         for j, k in enumerate(seen.tolist()):
             parts.append(self._marker_head(names[k]))
             parts.append(floats[12 * j:12 * j + 12])
+        rows = _pose_rows(poses)
+        if rows:
+            values = np.zeros(len(rows), _BODY_VALUES)
+            values["id"] = [r[1] for r in rows]
+            values["pose"] = [r[2:10] for r in rows]
+            values["markers"] = [r[10] for r in rows]
+            values["tracked"] = [r[11] for r in rows]
+            packed = values.tobytes()
+            for k, row in enumerate(rows):
+                parts.append(self._body_head(row[0]))
+                parts.append(packed[_BODY_BYTES * k:_BODY_BYTES * (k + 1)])
         return b"".join(parts)
 
 
@@ -174,18 +234,21 @@ class OSCStreamer:
         self._thread.start()
 
     def __call__(self, index: int, markers: Markers3D,
-                 views: list[CameraView] | None = None) -> None:
+                 views: list[CameraView] | None = None, poses=None) -> None:  # noqa: ANN001
         time = views[0].timestamp if views else math.nan
-        self.send(index, markers, time)
+        self.send(index, markers, time, poses)
 
-    def send(self, index: int, markers: Markers3D, time: float = math.nan) -> None:
+    def send(self, index: int, markers: Markers3D, time: float = math.nan,
+             poses=None) -> None:  # noqa: ANN001 - a BodyPoses or None
         """Queue frame ``index`` (at ``time`` s: default ``index / rate``, or -1 without a
-        rate) for sending; returns at once, dropping the oldest waiting frame if need be."""
+        rate), with its bodies' ``poses`` if any, for sending; returns at once, dropping the
+        oldest waiting frame if need be."""
         if self._closed:
             return
         if math.isnan(time):
             time = index / self.rate if self.rate else -1.0
-        item = (int(index), float(time), markers.names, np.array(markers.xyz, dtype=np.float64))
+        item = (int(index), float(time), markers.names, np.array(markers.xyz, dtype=np.float64),
+                poses)
         with self._lock:
             self.stats.queued += 1
             self._put_dropping_oldest(item)
@@ -208,9 +271,9 @@ class OSCStreamer:
             item = self._queue.get()
             if item is _STOP:
                 return
-            index, time, names, xyz = item
+            index, time, names, xyz, poses = item
             try:
-                self.client.send(_Packet(self.encoder.encode(index, time, names, xyz)))
+                self.client.send(_Packet(self.encoder.encode(index, time, names, xyz, poses)))
             except Exception:  # a lost receiver or a bad frame must not end the stream
                 self.stats.failed += 1
             else:
