@@ -234,17 +234,17 @@ def test_a_port_in_use_is_one_line_naming_it(body_take, capsys) -> None:
             assert err.count("\n") == 1 and f"{flag} {port}" in err and "in use" in err, err
 
 
-def test_capture_natnet_serves_the_live_markers(tmp_path) -> None:
-    """``capture --natnet`` on the synthetic rig: a client connecting while it films gets
-    the model (the rig's labelled markers) and the frames in order."""
+def read_live(command: list[str], ports: list[int], n_frames: int = 30,
+              cwd: Path | None = None) -> tuple[list, object]:
+    """Run ``openmocap COMMAND`` (a live source serving NatNet on ``ports``); ping it until
+    it answers, then read ``n_frames`` frames and its model as a bare loopback client.
+    Returns the frame numbers and the model (parsed by the `natnet` package)."""
     from openmocap.output.natnet import protocol as nn
 
-    ports = free_udp_ports(2)
     child = subprocess.Popen(
-        [sys.executable, "-m", "openmocap", "capture", "--source", "synthetic", "--cameras",
-         "4", "--duration", "4", "--quiet", "-o", str(tmp_path / "take"), "--natnet",
-         "--host", LOOPBACK, "--port-command", str(ports[0]), "--port-data", str(ports[1])],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        [sys.executable, "-m", "openmocap", *command, "--quiet", "--natnet", "--host",
+         LOOPBACK, "--port-command", str(ports[0]), "--port-data", str(ports[1])],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=cwd)
     server = (LOOPBACK, ports[0])
     frames: list[int] = []
     model = None
@@ -252,13 +252,13 @@ def test_capture_natnet_serves_the_live_markers(tmp_path) -> None:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             sock.bind((LOOPBACK, 0))
             sock.settimeout(0.2)
-            for _ in range(int(WAIT_S / 0.2)):  # ping until the capture serves
+            for _ in range(int(WAIT_S / 0.2)):  # ping until it serves
                 sock.sendto(nn.message(nn.NAT_CONNECT, b"Ping\0"), server)
                 with contextlib.suppress(TimeoutError):
                     if sock.recv(65536)[:2] == struct_id(nn.NAT_SERVERINFO):
                         break
             sock.settimeout(WAIT_S)
-            while len(frames) < 30:
+            while len(frames) < n_frames or model is None:
                 packet = sock.recv(65536)
                 if packet[:2] == struct_id(nn.NAT_FRAMEOFDATA):
                     frames.append(nn.frame_stamps(packet)[0])
@@ -273,9 +273,27 @@ def test_capture_natnet_serves_the_live_markers(tmp_path) -> None:
         if child.poll() is None:
             child.kill()
             child.wait()
+    return frames, model
+
+
+def test_capture_natnet_serves_the_live_markers(tmp_path) -> None:
+    """``capture --natnet`` on the synthetic rig: a client connecting while it films gets
+    the model (the rig's labelled markers) and the frames in order."""
+    frames, model = read_live(["capture", "--source", "synthetic", "--cameras", "4",
+                               "--duration", "4", "-o", str(tmp_path / "take")],
+                              free_udp_ports(2))
     assert frames == sorted(frames) and len(set(frames)) == len(frames)
-    assert model is not None and model.marker_sets[0].name == "all"
+    assert model.marker_sets[0].name == "all"
     assert len(model.marker_sets[0].marker_names) > 10  # the walk's labelled markers
+
+
+def test_stream_a_live_source(tmp_path) -> None:
+    """``stream --source synthetic``: the live pipeline served, nothing recorded."""
+    frames, model = read_live(["stream", "--source", "synthetic", "--cameras", "4",
+                               "--duration", "4"], free_udp_ports(2), cwd=tmp_path)
+    assert frames == sorted(frames) and len(set(frames)) == len(frames)
+    assert len(model.marker_sets[0].marker_names) > 10
+    assert not list(tmp_path.iterdir())
 
 
 def struct_id(kind: int) -> bytes:
