@@ -10,11 +10,14 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from openmocap import console
 from openmocap.cameras.base import Camera
 from openmocap.errors import InputError, UnusableResult
+
+if TYPE_CHECKING:
+    from openmocap.settings import Settings
 
 EXIT_OK, EXIT_FAILED = 0, 1
 SOURCES = "synthetic | v100 | opencv:N | module:Class (a camera plug-in)"
@@ -32,6 +35,19 @@ def _size(text: str) -> tuple[int, int]:
     if not (width.isdigit() and height.isdigit()):
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}")
     return int(width), int(height)
+
+
+def _floor(args: argparse.Namespace, settings: Settings) -> int | None:
+    """The sparse frames' floor: ``--floor``, else :func:`default_floor` of the threshold."""
+    if args.format != "sparse":
+        if args.floor is not None:
+            raise InputError("--floor", f"is for --format sparse, not {args.format}")
+        return None
+    from openmocap.cameras.sparse import check_floor, default_floor
+
+    if args.floor is not None:
+        return check_floor(args.floor)
+    return default_floor(int(settings.detection.threshold))
 
 
 def add_parser(subparsers: Any) -> None:
@@ -54,8 +70,14 @@ def add_parser(subparsers: Any) -> None:
     capture.add_argument("--frames", type=int, default=None, help="frames to record")
     capture.add_argument("--rate", type=float, default=None,
                          help="frame rate, Hz (synthetic default 100; others: the cameras')")
-    capture.add_argument("--format", choices=("png", "ffv1"), default="png",
-                         help="PNG folders (default) or FFV1 video per camera")
+    capture.add_argument("--format", choices=("sparse", "png", "ffv1"), default="sparse",
+                         help="sparse frames (default: the runs of pixels at or above "
+                              "--floor, SPARSE-FRAMES.md), PNG folders or FFV1 video per "
+                              "camera")
+    capture.add_argument("--floor", type=int, default=None,
+                         help="sparse: the lowest pixel value kept, 1-255 (default: half the "
+                              "detection threshold, so the take reprocesses exactly at any "
+                              "threshold from floor - 1 up)")
     capture.add_argument("--png-compression", type=int, default=0,
                          help="PNG zlib level 0-9 (default 0: fastest, largest)")
     capture.add_argument("--buffer-mb", type=float, default=1024,
@@ -321,6 +343,7 @@ def run_capture(args: argparse.Namespace) -> int:
     try:
         recorder = TakeRecorder(out, {c.name: tuple(c.size) for c in rig.cameras}, rate,
                                 fmt=args.format, png_compression=args.png_compression,
+                                floor=_floor(args, settings),
                                 buffer_bytes=int(args.buffer_mb * 2**20),
                                 threads=args.writer_threads)
         bar = _bar(args, rate)

@@ -216,7 +216,7 @@ class VideoController(threading.Thread):
             t1 = clock()
             if not frames:
                 return
-            found = self.detector.detect_many([frame.image for frame in frames])
+            found = self.detector.detect_frames(frames)
             t2 = clock()
             if len(found) != len(frames):
                 raise RuntimeError(f"{type(self.detector).__name__}.detect_many gave "

@@ -2,8 +2,9 @@
 
 Two pieces:
 
-- :class:`TakeRecorder` writes frames into the take folder: PNG folders
-  (``camN/frame_000000.png`` ...) or FFV1 videos (``camN.mkv``), and
+- :class:`TakeRecorder` writes frames into the take folder: sparse frames
+  (``camN.runs``, SPARSE-FRAMES.md), PNG folders (``camN/frame_000000.png`` ...)
+  or FFV1 videos (``camN.mkv``), and
   ``take.toml``. :meth:`TakeRecorder.submit` never blocks: frames wait in a
   queue bounded in bytes (large: a gigabyte by default) that writer threads
   drain. If the disk cannot keep up and the queue fills, the frame is not
@@ -37,16 +38,18 @@ import numpy as np
 import tomli_w
 
 from openmocap.cameras.base import Camera
+from openmocap.cameras.sparse import SparseFrame, SparseWriter, check_floor
 from openmocap.cameras.sync import FrameSync, Group, SyncReport
 from openmocap.controllers import begin_live, end_live
 from openmocap.errors import InputError
 from openmocap.output.atomic import write_atomic
 from openmocap.output.base import MarkerSink, MarkerWriter
+from openmocap.take import SPARSE_SUFFIX
 from openmocap.types import Frame, Markers3D
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("png", "ffv1")
+FORMATS = ("sparse", "png", "ffv1")
 DEFAULT_BUFFER_BYTES = 1 << 30
 FRAME_NAME = "frame_{:06d}.png"
 SUMMARY_FILE = "capture.toml"
@@ -174,8 +177,11 @@ class TakeRecorder:
     path : the take folder; it must not exist or be empty (:func:`check_take_folder`).
     cameras : ``{name: (width, height)}`` in take order.
     rate : frames per second (``take.toml``).
-    fmt : ``"png"`` (a folder of 8-bit PNGs per camera) or ``"ffv1"`` (a
-        lossless ``camN.mkv`` per camera).
+    fmt : ``"sparse"`` (a ``camN.runs`` file of the runs of pixels >= ``floor`` per
+        camera, SPARSE-FRAMES.md), ``"png"`` (a folder of 8-bit PNGs per camera) or
+        ``"ffv1"`` (a lossless ``camN.mkv`` per camera).
+    floor : with ``"sparse"``, the lowest pixel value kept (1-255): the take reprocesses
+        exactly at any threshold >= ``floor - 1``.
     png_compression : zlib level 0-9; 0 (no compression, the default) is the
         one that keeps up with four noisy 640x480 cameras at 100 Hz on two cores.
     buffer_bytes : frames waiting for the disk may hold this much memory.
@@ -184,7 +190,7 @@ class TakeRecorder:
     """
 
     def __init__(self, path: str | Path, cameras: dict[str, tuple[int, int]], rate: float, *,
-                 fmt: str = "png", png_compression: int = 0,
+                 fmt: str = "png", png_compression: int = 0, floor: int | None = None,
                  buffer_bytes: int = DEFAULT_BUFFER_BYTES, threads: int = 2,
                  on_event: EventCallback | None = None) -> None:
         if fmt not in FORMATS:
@@ -195,6 +201,10 @@ class TakeRecorder:
         self.rate = float(rate)
         self.fmt = fmt
         self.params = _png_params(png_compression)
+        if fmt == "sparse" and floor is None:
+            raise ValueError("sparse frames need a floor")
+        self.floor = None if floor is None else check_floor(floor)
+        self._sparse: dict[str, SparseWriter] = {}
         self.buffer_bytes = int(buffer_bytes)
         self.on_event = on_event
         self.records = {name: CameraRecord(name, tuple(size)) for name, size in cameras.items()}
@@ -233,6 +243,9 @@ class TakeRecorder:
         for name, record in self.records.items():
             if self.fmt == "png":
                 (self.path / name).mkdir()
+            elif self.fmt == "sparse":
+                self._sparse[name] = SparseWriter(self.path / f"{name}{SPARSE_SUFFIX}",
+                                                  record.size, self.floor)
             else:
                 video = cv2.VideoWriter(str(self.path / f"{name}.mkv"),
                                         cv2.VideoWriter_fourcc(*"FFV1"), self.rate,
@@ -355,6 +368,10 @@ class TakeRecorder:
                     self._warned = False
 
     def _store(self, item: _Item, record: CameraRecord) -> None:
+        if self.fmt == "sparse":
+            self._store_sparse(item, record)
+            record.written += 1
+            return
         if item.frame is not None:
             image = np.asarray(item.frame.image)
             if image.shape != (record.size[1], record.size[0]) or image.dtype != np.uint8:
@@ -371,6 +388,27 @@ class TakeRecorder:
             elif not cv2.imwrite(str(path), image, self.params):
                 raise OSError(f"could not write {path}")
         record.written += 1
+
+    def _store_sparse(self, item: _Item, record: CameraRecord) -> None:
+        """The frame's runs at or above the floor: a camera's own runs (a sparse frame, a
+        V100's stripes) as they came, an image's found here; a dropped frame has none."""
+        store = self._sparse[item.camera]
+        frame = item.frame
+        if frame is None:
+            store.add(item.index, np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
+        elif isinstance(frame, SparseFrame) and frame.floor >= self.floor:
+            store.add(item.index, frame.runs, frame.values)
+        elif hasattr(frame, "paint_value"):  # a V100's StripeFrame: runs without values
+            runs = np.asarray(frame.runs)
+            store.add(item.index, runs, np.full(int((runs[:, 2] - runs[:, 1]).sum()),
+                                                frame.paint_value, np.uint8))
+        else:
+            image = np.asarray(frame.image)
+            if image.shape != (record.size[1], record.size[0]) or image.dtype != np.uint8:
+                raise ValueError(f"frame of shape {image.shape} {image.dtype}, expected "
+                                 f"{record.size[1]}x{record.size[0]} uint8")
+            sparse = SparseFrame.from_image(item.camera, item.index, 0.0, image, self.floor)
+            store.add(item.index, sparse.runs, sparse.values)
 
     def close(self) -> RecordingSummary:
         """Write every queued frame, finish the videos and ``take.toml``; returns the summary.
@@ -397,6 +435,13 @@ class TakeRecorder:
             writer.join()
         for video in self._videos.values():
             video.release()
+        for name, store in self._sparse.items():
+            try:
+                store.close()
+            except OSError as err:
+                if self.summary.failed is None:
+                    self.summary.failed = f"{name}: {err}"
+                    self._event(f"recording: cannot write {self.summary.failed}")
         summary = self.summary
         summary.drain_seconds = time.perf_counter() - start
         summary.seconds = time.perf_counter() - self._opened
@@ -404,7 +449,8 @@ class TakeRecorder:
         kept = [name for name, r in self.records.items() if r.written]
         for name, record in self.records.items():
             if not record.written:
-                target = self.path / (name if self.fmt == "png" else f"{name}.mkv")
+                target = self.path / (name if self.fmt == "png" else
+                                      f"{name}{SPARSE_SUFFIX if self._sparse else '.mkv'}")
                 if target.is_dir():
                     shutil.rmtree(target, ignore_errors=True)
                 else:

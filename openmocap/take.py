@@ -6,14 +6,20 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 
 from openmocap.errors import InputError
 from openmocap.toml_file import read_toml
 
+if TYPE_CHECKING:
+    from openmocap.cameras.sparse import SparseReader
+
 DEFAULT_RATE = 100.0
 VIDEO_SUFFIXES = (".avi", ".mkv", ".mp4", ".mov")
+SPARSE_SUFFIX = ".runs"
+"""A camera stored as sparse frames (``camN.runs``, SPARSE-FRAMES.md)."""
 FRAME_GLOB = "frame_*.png"
 FRAME_NAME = re.compile(r"frame_(\d+)\.png")
 
@@ -22,7 +28,8 @@ FRAME_NAME = re.compile(r"frame_(\d+)\.png")
 class Take:
     """A take on disk.
 
-    ``sources[name]`` is the camera's PNG folder or video file; ``n_frames`` is
+    ``sources[name]`` is the camera's PNG folder, video file or sparse frame file
+    (``camN.runs``); ``n_frames`` is
     the shortest camera's length (the take ends there). ``warnings`` are what a
     reader should tell the user (frames missing, cameras of uneven length).
     """
@@ -49,6 +56,16 @@ class Take:
         if camera not in self._frames:
             self._frames[camera] = _numbered(self.sources[camera])
         return self._frames[camera]
+
+    def is_sparse(self, camera: str) -> bool:
+        """The camera is stored as sparse frames."""
+        return self.sources[camera].suffix == SPARSE_SUFFIX
+
+    def sparse_reader(self, camera: str) -> SparseReader:
+        """A reader of a sparse camera's file (the caller closes it)."""
+        from openmocap.cameras.sparse import SparseReader
+
+        return SparseReader(self.sources[camera])
 
 
 def open_take(path: str | Path, rate: float | None = None) -> Take:
@@ -121,9 +138,23 @@ def _warnings(take: Take, lengths: dict[str, int]) -> list[str]:
     for name in take.cameras:
         if take.sources[name].is_dir():
             gaps = [i for i, f in enumerate(take.frame_files(name)[: take.n_frames]) if f is None]
-            if gaps:
-                shown = ", ".join(str(i) for i in gaps[:5]) + (", ..." if len(gaps) > 5 else "")
-                missing.append(f"{name} {len(gaps)} (frame {shown})")
+            count = len(gaps)
+        elif take.is_sparse(name):
+            reader = take.sparse_reader(name)
+            try:
+                gaps = [i for i in reader.missing_frames(6) if i < take.n_frames]
+                count = reader.missing if len(gaps) > 5 else len(gaps)
+                if reader.torn is not None:
+                    warnings.append(f"{take.sources[name]}: {reader.torn} (a capture that "
+                                    f"stopped while writing it?): read up to frame "
+                                    f"{reader.n_frames - 1}")
+            finally:
+                reader.close()
+        else:
+            continue
+        if gaps:
+            shown = ", ".join(str(i) for i in gaps[:5]) + (", ..." if count > 5 else "")
+            missing.append(f"{name} {count} (frame {shown})")
     if missing:
         warnings.append("frame files missing, taken as frames the camera did not deliver "
                         f"(it saw nothing): {'; '.join(missing)}")
@@ -143,7 +174,8 @@ def _discover(path: Path) -> dict[str, Path]:
             found[entry.name] = entry
         elif entry.is_dir() and re.fullmatch(r"cam\w*", entry.name):
             found[entry.name] = entry  # an empty camera folder still names a camera
-        elif entry.is_file() and entry.suffix.lower() in VIDEO_SUFFIXES:
+        elif entry.is_file() and (entry.suffix.lower() in VIDEO_SUFFIXES
+                                  or entry.suffix == SPARSE_SUFFIX):
             found.setdefault(entry.stem, entry)
     return found
 
@@ -152,6 +184,12 @@ def _count_frames(take: Take, name: str) -> int:
     source = take.sources[name]
     if source.is_dir():
         return len(take.frame_files(name))
+    if take.is_sparse(name):
+        reader = take.sparse_reader(name)
+        try:
+            return reader.n_frames
+        finally:
+            reader.close()
     capture = cv2.VideoCapture(str(source))
     try:
         if not capture.isOpened():

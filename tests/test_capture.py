@@ -16,6 +16,7 @@ import pytest
 
 from openmocap.calibration.io import load_calibration, save_calibration
 from openmocap.cameras.base import Camera
+from openmocap.cameras.sparse import SparseReader, paint
 from openmocap.cameras.sync import Group
 from openmocap.cameras.v100 import transport
 from openmocap.cameras.v100.camera import paint_runs
@@ -37,17 +38,44 @@ def pngs(folder: Path) -> int:
     return len(list(folder.glob("frame_*.png")))
 
 
+def stored(take: Path, camera: str) -> int:
+    """Frames stored for ``camera``: in its sparse file (capture's default) or PNG folder."""
+    runs = take / f"{camera}.runs"
+    if not runs.exists():
+        return pngs(take / camera)
+    reader = SparseReader(runs)
+    try:
+        return reader.n_frames - reader.missing
+    finally:
+        reader.close()
+
+
+def stored_image(take: Path, camera: str, index: int) -> np.ndarray:
+    """Frame ``index`` of ``camera`` as an image, whatever the take stores."""
+    runs = take / f"{camera}.runs"
+    if not runs.exists():
+        return cv2.imread(str(take / camera / f"frame_{index:06d}.png"), cv2.IMREAD_UNCHANGED)
+    reader = SparseReader(runs)
+    try:
+        found = reader.read(index)
+        assert found is not None, f"{camera} has no frame {index}"
+        return paint(*found, reader.size)
+    finally:
+        reader.close()
+
+
 def test_a_synthetic_capture_writes_the_take_its_truth_and_a_live_trc(tmp_path: Path) -> None:
     take = tmp_path / "live"
     assert main(["capture", "--cameras", "2", "--frames", "40", "-o", str(take),
                  "--quiet"]) == 0
     opened = open_take(take)
     assert opened.cameras == ["cam0", "cam1"] and opened.n_frames == 40
-    assert opened.rate == 100.0 and pngs(take / "cam0") == pngs(take / "cam1") == 40
+    assert opened.rate == 100.0 and stored(take, "cam0") == stored(take, "cam1") == 40
+    assert opened.is_sparse("cam0")  # capture's default storage
     rig = load_calibration(take / "calibration.toml")
     labels = read_labels(take / "labels.toml")
     assert rig.names == ["cam0", "cam1"] and set(labels) == {"cam0", "cam1"}
-    image = cv2.imread(str(take / "cam0" / "frame_000000.png"), cv2.IMREAD_UNCHANGED)
+    image = stored_image(take, "cam0", 0)
     assert image.shape == (480, 640) and image.dtype == np.uint8 and image.max() > 200
     trc = read_trc(tmp_path / "live.trc")
     assert trc.n_frames == 40 and np.isfinite(trc.xyz).any()
@@ -108,7 +136,7 @@ def test_a_camera_from_outside_the_package_records_a_take(tmp_path: Path) -> Non
     opened = open_take(take)
     assert opened.cameras == ["cam0", "cam1"] and opened.n_frames == 25
     assert opened.rate == 50.0
-    image = cv2.imread(str(take / "cam1" / "frame_000010.png"), cv2.IMREAD_UNCHANGED)
+    image = stored_image(take, "cam1", 10)
     assert image.shape == (60, 80) and image[30, 14] == 250 and image[30, 20] == 0
 
 
@@ -183,11 +211,11 @@ def test_unplugging_a_v100_mid_capture_leaves_a_valid_take_naming_the_camera(
     summary = report(take)
     assert "unplugged" in summary["cameras"]["cam1"]["lost"]
     assert "lost" not in summary["cameras"]["cam0"]
-    kept = pngs(take / "cam1")
-    assert pngs(take / "cam0") == 80 and 25 <= kept <= 30
+    kept = stored(take, "cam1")
+    assert stored(take, "cam0") == 80 and 25 <= kept <= 30
     opened = open_take(take)  # the take stays valid: it ends at the shorter camera
     assert opened.cameras == ["cam0", "cam1"] and opened.n_frames == kept
-    first = cv2.imread(str(take / "cam0" / "frame_000000.png"), cv2.IMREAD_UNCHANGED)
+    first = stored_image(take, "cam0", 0)
     assert first.shape == (480, 640)
     assert np.array_equal(first > 0, paint_runs(frames[0], (640, 480)) > 0) or \
         summary["cameras"]["cam0"]["camera_drops"] > 0
@@ -253,7 +281,8 @@ def test_ctrl_c_finishes_the_take_and_the_trc(tmp_path: Path) -> None:
                                 "--quiet"], stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
-        while not (take / "cam0").is_dir() or pngs(take / "cam0") < 20:
+        runs = take / "cam0.runs"
+        while not (runs.is_file() and runs.stat().st_size >= 16) or stored(take, "cam0") < 20:
             assert process.poll() is None, process.stderr.read()
             assert time.monotonic() < deadline, "the capture never got going"
             time.sleep(0.1)

@@ -1,4 +1,4 @@
-"""Replaying a recorded take's camera: a folder of PNGs or a video file."""
+"""Replaying a recorded take's camera: a folder of PNGs, a video file or sparse frames."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from openmocap.cameras.base import Camera
+from openmocap.cameras.sparse import SparseFrame, SparseReader
 from openmocap.errors import InputError
 from openmocap.take import Take
 from openmocap.types import Frame
@@ -21,6 +22,8 @@ class PlaybackCamera(Camera):
     """
 
     live = False
+    start = 0
+    """The take's number of this camera's frame 0 (a range of a take starts later)."""
 
     def __init__(self, take: Take, name: str, n_frames: int | None = None) -> None:
         self.take = take
@@ -32,9 +35,17 @@ class PlaybackCamera(Camera):
         self._index = 0
         self._files = take.frame_files(name) if self.source.is_dir() else None
         self._video: cv2.VideoCapture | None = None
+        self._sparse: SparseReader | None = None
+        self.floor: int | None = None
+        """The sparse frames' floor (pixels under it read as 0), or None for whole frames."""
         self.size = self._probe_size()
 
     def _probe_size(self) -> tuple[int, int]:
+        if self.take.is_sparse(self.name):
+            reader = self.take.sparse_reader(self.name)
+            reader.close()
+            self.floor = reader.floor
+            return reader.size
         if self._files is not None:
             first = next(i for i, f in enumerate(self._files) if f is not None)
             image = self._read_png(first)
@@ -49,12 +60,17 @@ class PlaybackCamera(Camera):
 
     def open(self) -> None:
         self._index = 0
-        if self._files is None:
+        if self.floor is not None:
+            self._reader()
+        elif self._files is None:
             self._video = cv2.VideoCapture(str(self.source))
             if not self._video.isOpened():
                 raise InputError(self.source, "OpenCV cannot open this video")
 
     def close(self) -> None:
+        if self._sparse is not None:
+            self._sparse.close()
+            self._sparse = None
         if self._video is not None:
             self._video.release()
             self._video = None
@@ -63,6 +79,11 @@ class PlaybackCamera(Camera):
         if self._index >= self.n_frames:
             return None
         start = time.perf_counter()
+        if self.floor is not None:
+            frame = self._read_sparse(self._index)
+            self.decode_seconds += time.perf_counter() - start
+            self._index += 1
+            return frame
         if self._files is not None:
             image = self._read_png(self._index)
         else:
@@ -73,6 +94,28 @@ class PlaybackCamera(Camera):
         frame = Frame(self.name, self._index, self._index / self.rate, image)
         self._index += 1
         return frame
+
+    def delivered(self, index: int) -> bool:
+        """The camera delivered its frame ``index`` (a PNG folder or a sparse file may lack
+        frames; a video holds every frame)."""
+        if self.floor is not None:
+            return self._reader().read(self.start + index) is not None
+        if self._files is not None:
+            return self._files[index] is not None
+        return True
+
+    def _reader(self) -> SparseReader:
+        """The sparse file's reader, opened on first use (closed by :meth:`close`)."""
+        if self._sparse is None:
+            self._sparse = self.take.sparse_reader(self.name)
+        return self._sparse
+
+    def _read_sparse(self, index: int) -> SparseFrame:
+        found = self._reader().read(self.start + index)
+        if found is None:  # a frame the camera did not deliver: it saw nothing
+            found = (np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
+        return SparseFrame(self.name, index, index / self.rate, found[0], found[1], self.size,
+                           self.floor)
 
     def _read_png(self, index: int) -> np.ndarray:
         path = self._files[index]  # type: ignore[index]

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from openmocap.settings import DetectionSettings, TrackingSettings
 from openmocap.types import POIs, Tracked2D
+
+if TYPE_CHECKING:
+    from openmocap.types import Frame
 
 DETECT_BATCH = 8
 """Frames a camera's thread reads ahead from a source that is not live and hands to
@@ -33,6 +37,12 @@ class Detector(ABC):
         in one call: a compiled detector that lets go of Python's lock once for all of
         them leaves it to the other threads for longer."""
         return [self.detect(image) for image in images]
+
+    def detect_frames(self, frames: list[Frame]) -> list[POIs]:
+        """The POIs of each of one camera's frames, in order: :meth:`detect_many` of their
+        images. A detector that can work on what a frame holds (the runs of a sparse
+        frame) without its image overrides this."""
+        return self.detect_many([frame.image for frame in frames])
 
 
 class Tracker2D(ABC):

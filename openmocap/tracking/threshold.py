@@ -39,14 +39,21 @@ A camera that sends run-length "stripes" instead of images can feed them to
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
+from openmocap.errors import InputError
 from openmocap.settings import DetectionSettings
 from openmocap.tracking.base import DETECT_BATCH, Detector
 from openmocap.types import POIs
+
+if TYPE_CHECKING:
+    from openmocap.cameras.sparse import SparseFrame
+    from openmocap.types import Frame
 
 CENTROIDS = ("weighted", "binary")
 
@@ -327,6 +334,57 @@ def _detect(image, threshold, weighted, min_area, max_area):
 
 
 @_kernel
+def _runs_above(runs, values, threshold, weighted):
+    """The runs of pixels > ``threshold`` inside stored runs (n, 3) ``[row, start, stop)``
+    with their ``values``, and each one's sums of weight and weight * x, as
+    :func:`_scan` and :func:`_image_run_sums` (or :func:`_binary_run_sums`) give them on
+    the painted image, when every pixel > ``threshold`` is in a stored run."""
+    out = np.empty((len(values) // 2 + len(runs), 3), np.int64)
+    weight = np.empty(len(out))
+    weight_x = np.empty(len(out))
+    n = 0
+    k = 0
+    for i in range(len(runs)):
+        row = runs[i, 0]
+        open_at = -1
+        total = 0
+        total_x = 0
+        for x in range(runs[i, 1], runs[i, 2]):
+            value = np.int64(values[k]) - threshold
+            k += 1
+            if value > 0:
+                if open_at < 0:
+                    open_at = x
+                    total = 0
+                    total_x = 0
+                total += value
+                total_x += value * x
+            elif open_at >= 0:
+                out[n, 0], out[n, 1], out[n, 2] = row, open_at, x
+                weight[n], weight_x[n] = total, total_x
+                n += 1
+                open_at = -1
+        if open_at >= 0:
+            out[n, 0], out[n, 1], out[n, 2] = row, open_at, runs[i, 2]
+            weight[n], weight_x[n] = total, total_x
+            n += 1
+    out = out[:n]
+    if not weighted:
+        weight, weight_x = _binary_run_sums(out)
+        return out, weight, weight_x
+    return out, weight[:n], weight_x[:n]
+
+
+@_kernel
+def _detect_runs(runs, values, width, threshold, weighted, min_area, max_area):
+    """:func:`_detect` of the image that stored runs and their values paint."""
+    found, weight, weight_x = _runs_above(runs, values, threshold, weighted)
+    stride = width + 1
+    start, end = _keys(found, stride)
+    return _measure(_label(start, end, stride), found, weight, weight_x, min_area, max_area)
+
+
+@_kernel
 def _detect_many(images, threshold, weighted, min_area, max_area):
     """:func:`_detect` of each image of a tuple (a camera's batch), in one call."""
     found = []
@@ -516,6 +574,31 @@ def blobs_from_runs(
     return POIs(xy, area)
 
 
+def detect_sparse(
+    frame: SparseFrame,
+    threshold: int,
+    min_area_px: float = 0.0,
+    max_area_px: float = np.inf,
+    centroid: str = "weighted",
+) -> POIs:
+    """:func:`detect_blobs` of a sparse frame, from its runs (the image is never painted).
+
+    Exactly what :func:`detect_blobs` gives on ``frame.image`` when ``threshold >=
+    frame.floor - 1``; below that the frame does not hold the pixels the threshold keeps,
+    and :class:`~openmocap.errors.InputError` says so.
+    """
+    threshold = _check_options(threshold, centroid)
+    if threshold < frame.floor - 1:
+        raise InputError("threshold", f"{threshold} is under the floor of {frame.camera}'s "
+                         f"sparse frames ({frame.floor}): they hold only pixels >= "
+                         f"{frame.floor}, so the lowest threshold is {frame.floor - 1}")
+    runs = np.ascontiguousarray(frame.runs, np.int64).reshape(-1, 3)
+    xy, area = _detect_runs(runs, np.ascontiguousarray(frame.values, np.uint8),
+                            int(frame.size[0]), threshold, centroid == "weighted",
+                            float(min_area_px), float(max_area_px))
+    return POIs(xy, area)
+
+
 class ThresholdDetector(Detector):
     """The original program's detector, with a sub-pixel centroid by default.
 
@@ -551,3 +634,16 @@ class ThresholdDetector(Detector):
         found = _detect_many(batch, int(self.settings.threshold),
                              self.settings.centroid == "weighted", float(low), float(high))
         return [POIs(xy, area) for xy, area in found]
+
+    def detect_frames(self, frames: list[Frame]) -> list[POIs]:
+        from openmocap.cameras.sparse import SparseFrame
+
+        if not frames or not all(isinstance(f, SparseFrame) for f in frames):
+            return super().detect_frames(frames)
+        settings = self.settings
+        found = []
+        for frame in frames:
+            low, high = settings.area_limits(*frame.size)
+            found.append(detect_sparse(frame, int(settings.threshold), float(low),
+                                       float(high), settings.centroid))
+        return found
