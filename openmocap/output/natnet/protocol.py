@@ -317,6 +317,7 @@ class FrameEncoder:
         self.names: list[str] = []
         self._unnamed = np.zeros(0, bool)
         self._named: list[int] = []  # columns of the "all" set, in order
+        self._named_columns = np.zeros(0, np.int64)
         self.model = Model((("all", ()),) + tuple((b.name, b.markers) for b in self.bodies),
                            self.bodies)
         self.changed = False
@@ -338,6 +339,7 @@ class FrameEncoder:
         added = [start + k for k in np.flatnonzero(~flags).tolist()]
         if added:
             self._named += added
+            self._named_columns = np.array(self._named, np.int64)
             self.model = Model(((("all", tuple(self.names[k] for k in self._named)),)
                                 + self.model.marker_sets[1:]), self.bodies)
             self.changed = True
@@ -368,11 +370,10 @@ class FrameEncoder:
         markers = labelled_markers(ids[seen].astype(np.uint32), xyz_m[seen],
                                    params[seen].astype(np.uint16))
         unlabelled = xyz_m[seen & unnamed & ~in_body]
-        named = np.array(self._named, np.int64)
-        all_set = np.nan_to_num(xyz_m[named[named < m]], nan=0.0) if len(named) else \
-            np.zeros((0, 3))
-        if len(all_set) < len(named):
-            all_set = np.vstack([all_set, np.zeros((len(named) - len(all_set), 3))])
+        named = self._named_columns
+        all_set = np.zeros((len(named), 3))
+        here = named < m
+        all_set[here] = np.where(seen[named[here], None], xyz_m[named[here]], 0.0)
         sets = [("all", all_set)]
         records = None
         if self.bodies:
@@ -381,14 +382,14 @@ class FrameEncoder:
                 position = np.zeros((len(self.bodies), 3))
                 quaternion = np.tile([0.0, 0.0, 0.0, 1.0], (len(self.bodies), 1))
                 residual = np.zeros(len(self.bodies))
-            else:
+            else:  # untracked rows (NaN) are not read: rigid_bodies copies tracked ones
                 tracked = np.asarray(poses.tracked, bool)
-                position = np.nan_to_num(np.asarray(poses.position, np.float64)) / 1000.0
+                position = np.asarray(poses.position, np.float64) / 1000.0
                 quaternion = np.asarray(poses.quaternion, np.float64)
-                quaternion = np.where(np.isfinite(quaternion), quaternion, [0, 0, 0, 1.0])
-                residual = np.nan_to_num(np.asarray(poses.residual, np.float64)) / 1000.0
+                residual = np.asarray(poses.residual, np.float64) / 1000.0
             records = rigid_bodies(self._body_ids[:-1], position, quaternion, residual, tracked)
-            rotations = quaternion_matrices(quaternion)
+            rotations = quaternion_matrices(np.where(tracked[:, None], quaternion,
+                                                     [0.0, 0.0, 0.0, 1.0]))
             for b, layout in enumerate(self._layouts_m):
                 placed = layout @ rotations[b].T + position[b] if tracked[b] else \
                     np.zeros_like(layout)
