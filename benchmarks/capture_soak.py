@@ -1,9 +1,11 @@
-"""Capture soak: a 4-camera synthetic capture at 100 Hz for 60 s, recorded to PNG.
+"""Capture soak: a synthetic capture at 100 Hz (4 cameras for 60 s by default), recorded as
+``openmocap capture`` records it (sparse frames by default; PNG or FFV1 on request).
 
-It must record 24,000 frames (4 x 6,000) with 0 dropped. Prints:
+It must record every frame (4 x 6,000 by default) with 0 dropped. Prints:
 
-- what the writer costs per frame (PNG at zlib levels 0 and 1, FFV1 video),
-  on frames of the synthetic rig (sensor noise makes them hard to compress);
+- what the writer costs per frame (sparse frames, PNG at zlib levels 0 and 1, FFV1
+  video), on frames of the synthetic rig (sensor noise makes them hard to compress);
+- the process's memory (RSS) every ``--report-s`` seconds and the MB/s written;
 - the capture's figures: frames written, drops (by the cameras, by the
   writer), the writer's lag (time from hand-over to disk), how far the
   capture fell behind real time, CPU time and load average.
@@ -13,27 +15,40 @@ does, live detection, tracking and TRC included (``--no-live`` leaves them
 out). Exit status 1 if a frame is missing or dropped.
 
 Run: python benchmarks/capture_soak.py [--duration 60] [--cameras 4] [--no-live]
-     [--format png|ffv1] [--png-compression 0] [--keep DIR]
+     [--format sparse|png|ffv1] [--png-compression 0] [--report-s 60] [--keep DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import resource
 import shutil
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 from pathlib import Path
 
 import cv2
 import numpy as np
+import psutil
 
+from openmocap.cameras.sparse import SparseFrame, SparseWriter
 from openmocap.cameras.synthetic import synthetic_rig_cameras
 from openmocap.cli import main
 from openmocap.take import open_take
+
+
+def _bytes(folder: Path) -> int:
+    """Bytes of the files under ``folder`` (0 while it does not exist)."""
+    total = 0
+    for f in folder.rglob("*"):
+        with contextlib.suppress(OSError):
+            total += f.stat().st_size if f.is_file() else 0
+    return total
 
 
 def writer_costs(n: int = 60) -> None:
@@ -41,7 +56,19 @@ def writer_costs(n: int = 60) -> None:
     cameras, _ = synthetic_rig_cameras(1, realtime=False)
     cameras[0].open()
     frames = [cameras[0].grab().image for _ in range(n)]
+    SparseFrame.from_image("cam0", 0, 0.0, frames[0], 40)  # the kernels loaded
+    start = time.perf_counter()
+    sparse = [SparseFrame.from_image("cam0", k, 0.0, frame, 40) for k, frame in enumerate(frames)]
+    ms = (time.perf_counter() - start) / n * 1e3
     with tempfile.TemporaryDirectory() as tmp:
+        store = SparseWriter(f"{tmp}/cam0.runs", (640, 480), 40)
+        start = time.perf_counter()
+        for frame in sparse:
+            store.add_frame(frame)
+        store.close()
+        ms += (time.perf_counter() - start) / n * 1e3
+        size = os.path.getsize(f"{tmp}/cam0.runs") / 1024 / n
+        print(f"  sparse     : {ms:5.2f} ms/frame, {size:5.1f} KiB/frame (floor 40)")
         for level in (0, 1):
             params = [cv2.IMWRITE_PNG_COMPRESSION, level]
             if level == 0:
@@ -69,7 +96,9 @@ def main_soak() -> int:
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--cameras", type=int, default=4)
     parser.add_argument("--rate", type=float, default=100.0)
-    parser.add_argument("--format", default="png", choices=("png", "ffv1"))
+    parser.add_argument("--format", default="sparse", choices=("sparse", "png", "ffv1"))
+    parser.add_argument("--report-s", type=float, default=60.0,
+                        help="seconds between two memory lines (default 60)")
     parser.add_argument("--png-compression", type=int, default=0)
     parser.add_argument("--no-live", action="store_true")
     parser.add_argument("--keep", type=Path, default=None, help="keep the take here")
@@ -84,14 +113,29 @@ def main_soak() -> int:
     parent = Path(tempfile.mkdtemp(prefix="soak-", dir=args.keep.parent if args.keep else None))
     take = args.keep or parent / "take"
     flags = ["capture", "--cameras", str(args.cameras), "--duration", str(args.duration),
-             "--rate", str(args.rate), "--format", args.format,
-             "--png-compression", str(args.png_compression), "-o", str(take), "--quiet"]
+             "--rate", str(args.rate), "--format", args.format, "-o", str(take), "--quiet"]
+    if args.format == "png":
+        flags += ["--png-compression", str(args.png_compression)]
     if args.no_live:
         flags.append("--no-live")
     print(f"capture: openmocap {' '.join(flags)}")
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     wall0 = time.perf_counter()
+    done = threading.Event()
+    rss: list[float] = []
+
+    def watch() -> None:
+        process = psutil.Process()
+        while not done.wait(args.report_s):
+            rss.append(process.memory_info().rss / 2**20)
+            print(f"  {time.perf_counter() - wall0:6.0f} s: RSS {rss[-1]:6.0f} MiB, "
+                  f"{_bytes(take) / 2**20:8.1f} MiB written", flush=True)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
     status = main(flags)
+    done.set()
+    watcher.join()
     wall = time.perf_counter() - wall0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
@@ -106,11 +150,15 @@ def main_soak() -> int:
         writer_drops = sum(c["writer_drops"] for c in cams.values())
         on_disk = sum(len(list((take / n).glob("frame_*.png"))) for n in cams) \
             if args.format == "png" else written
-        disk = sum(f.stat().st_size for f in take.rglob("*") if f.is_file())
+        disk = _bytes(take)
         writer = report["writer"]
         print(f"frames written: {written} of {expected} ({on_disk} files on disk, "
               f"{disk / 2**30:.1f} GiB); take length {open_take(take).n_frames} frames")
         print(f"drops: {camera_drops} by the cameras, {writer_drops} by the writer")
+        print(f"written: {disk / 1e6 / args.duration:.2f} MB/s ({args.format})")
+        if len(rss) > 1:
+            print(f"RSS: {rss[0]:.0f} MiB at {args.report_s:g} s, {rss[-1]:.0f} MiB at the "
+                  f"last line ({rss[-1] / rss[0] - 1:+.1%}), at most {max(rss):.0f} MiB")
         print(f"writer lag: max {writer['max_lag_s'] * 1e3:.0f} ms, mean "
               f"{writer['mean_lag_s'] * 1e3:.1f} ms; queue max {writer['max_queued_frames']} "
               f"frames ({writer['max_queued_mb']:.0f} MB); drained in {writer['drain_s']:.2f} s "

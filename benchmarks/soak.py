@@ -6,18 +6,19 @@ correspondence, 3D tracking) writing the live TRC. What it records, into a tempo
 folder deleted at the end:
 
 - the live TRC (the markers), on disk, as ``capture`` writes it;
-- ``take.toml`` and the recorder's bookkeeping; every frame goes through the recorder's
-  queue and writer threads and is PNG-encoded (at ``--png-compression``) in memory, but
-  not written: 8 cameras of 640x480 PNGs are about 10 GiB a minute, an hour of which no
-  disk here holds. The encoding is the CPU a real recording spends; the disk's own
-  speed is not measured (``benchmarks/capture_soak.py`` does, for a minute of 4 cameras).
+- the take, as ``capture`` records it by default: every frame as sparse frames (the runs
+  of pixels at or above the floor, SPARSE-FRAMES.md), on disk through the recorder's
+  queue and writer threads (about 0.8 MB/s for 8 cameras, 3 GB an hour);
+- or, with ``--format png``, every frame PNG-encoded (at ``--png-compression``) in
+  memory but not written: 8 cameras of 640x480 PNGs are about 10 GiB a minute, an hour
+  of which no disk here holds. The encoding is the CPU such a recording spends.
 
 Once a minute it prints the RSS, the frames captured, the frames dropped (by the cameras,
 by the writer, skipped by the live pipeline) and the latency from a frame reaching the
 capture to its markers being written (p50, p99, max). Exit status 0 if nothing was
 dropped or skipped and the RSS grew by at most 10 % from minute 1 to the last; else 1.
 
-Run: python benchmarks/soak.py [--minutes 60] [--cameras 8] [--rate 100]
+Run: python benchmarks/soak.py [--minutes 60] [--cameras 8] [--rate 100] [--format sparse|png]
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import cv2
 import numpy as np
 import psutil
 
+from openmocap.cameras.sparse import default_floor
 from openmocap.cameras.synthetic import synthetic_rig_cameras
 from openmocap.core import Core, warm_up
 from openmocap.output.trc import TRCWriter
@@ -69,6 +71,9 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=60.0)
     parser.add_argument("--cameras", type=int, default=8)
     parser.add_argument("--rate", type=float, default=100.0)
+    parser.add_argument("--format", choices=("sparse", "png"), default="sparse",
+                        help="sparse frames written to disk (capture's default) or PNGs "
+                             "encoded in memory")
     parser.add_argument("--png-compression", type=int, default=0)
     parser.add_argument("--report-s", type=float, default=60.0,
                         help="seconds between two figure lines (default 60)")
@@ -83,8 +88,13 @@ def main() -> int:
             camera.open()
         labels = first_frame_labels(cameras[0].scene)
         take = folder / "take"
-        recorder = EncodingRecorder(take, {c.name: tuple(c.size) for c in cameras}, args.rate,
-                                    png_compression=args.png_compression)
+        sizes = {c.name: tuple(c.size) for c in cameras}
+        if args.format == "png":
+            recorder = EncodingRecorder(take, sizes, args.rate,
+                                        png_compression=args.png_compression)
+        else:
+            recorder = TakeRecorder(take, sizes, args.rate, fmt="sparse",
+                                    floor=default_floor(Settings().detection.threshold))
         capture = LiveCapture(cameras, recorder, args.rate, mode="index",
                               duration=args.minutes * 60, live=True,
                               on_event=lambda message: print(message, flush=True))
@@ -96,9 +106,10 @@ def main() -> int:
         trc = folder / "take.trc"
         writer = AlignedWriter(TRCWriter(trc, core.names, args.rate, calibration.units),
                                capture.feed)
+        stored = ("frames as sparse frames on disk" if args.format == "sparse" else
+                  f"frames PNG-encoded in memory (level {args.png_compression})")
         print(f"soak: {args.cameras} cameras at {args.rate:g} Hz for {args.minutes:g} min, "
-              f"live TRC on disk, frames PNG-encoded in memory (level {args.png_compression})"
-              f", in {folder}", flush=True)
+              f"live TRC on disk, {stored}, in {folder}", flush=True)
         print("minute  RSS_MiB  frames  drop_cam  drop_writer  live_skipped  "
               "latency_ms_p50/p99/max  cpu_cores  load", flush=True)
         errors: list[BaseException] = []
@@ -147,7 +158,10 @@ def main() -> int:
               f"{core.capture.frames}; latency p50 {p50:.1f} p99 {p99:.1f} max {longest:.1f} "
               f"ms; RSS {rss[0]:.0f} -> {rss[-1]:.0f} MiB ({growth:+.1%}); capture behind "
               f"real time at most {summary.max_sync_lag * 1e3:.0f} ms; "
-              f"{recorder.encoded_bytes / 2**30:.1f} GiB of PNG encoded"
+              + (f"{recorder.encoded_bytes / 2**30:.1f} GiB of PNG encoded"
+                 if args.format == "png" else
+                 f"{sum(p.stat().st_size for p in take.glob('*.runs')) / 2**20:.0f} MiB "
+                 "of sparse frames written")
               + (f"; live pipeline failed: {errors[0]!r}" if errors else ""), flush=True)
         return 0 if ok else 1
     finally:
