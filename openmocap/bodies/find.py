@@ -36,6 +36,11 @@ MIN_TRAVEL_MM = 50.0
 reflection, or a marker lying still, whose distances say nothing of rigidity."""
 MAX_RIGID_SPREAD_MM = 5.0
 """Whatever the gap says: a pair whose distance spreads more than this is not rigid."""
+NOISE_FACTOR = 5.0
+"""The rigid threshold is at most this many times the rigid pairs' median spread."""
+MIN_TURN_DEG = 30.0
+"""A marker seen less often than the body's others joins it only if it kept its place while
+the body turned this much."""
 MIN_GAP_RATIO = 3.0
 """The widest gap must separate the rigid spreads from the others by this factor."""
 
@@ -118,8 +123,9 @@ def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -
     threshold = rigid_threshold(spread[iu][candidate[iu]])
     if threshold is None:
         return FoundBodies([], [], float("nan"), float("nan"))
+    noise = float(np.median(spread[candidate & (spread <= threshold)]))
+    threshold = min(threshold, NOISE_FACTOR * noise)
     rigid = candidate & (spread <= threshold)
-    noise = float(np.median(spread[rigid]))
     merge_tol = max(threshold, 4.0 * noise)
     seen = np.isfinite(xyz).all(axis=-1)
     first = np.where(seen.any(axis=0), np.argmax(seen, axis=0), len(xyz))
@@ -130,7 +136,7 @@ def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -
         markers = _merge_fragments(cluster, rigid, median, together, xyz, merge_tol)
         markers = [m for m in markers if sum(_rigid_partners(m, markers, rigid)) >= 2]
         if len(markers) >= 3:
-            markers = _absorb(markers, xyz, merge_tol)
+            markers = _absorb(markers, xyz, merge_tol, 2.0 * noise)
         if markers is not None and len(markers) >= 3:
             found.append((min(int(first[c]) for m in markers for c in m), markers))
     found.sort(key=lambda f: f[0])
@@ -160,14 +166,18 @@ def _track(xyz: np.ndarray, markers: list[list[int]]) -> np.ndarray:
     return track
 
 
-def _absorb(markers: list[list[int]], xyz: np.ndarray, tol: float) -> list[list[int]] | None:
+def _absorb(markers: list[list[int]], xyz: np.ndarray, tol: float, still: float
+            ) -> list[list[int]] | None:
     """The markers of a cluster, the short ones checked in the frame of the long ones.
 
     The markers seen in a quarter as many frames as the most seen one at least (3 or more
     of them) make the core; each other marker is brought into the core's body frame in the
-    frames that see it with 3 core markers: one that stays put (within ``tol`` mm) is
-    merged with the core marker at that place (when seldom seen with it), or kept as a
-    marker of its own; one that does not stay put is dropped. None: no core."""
+    frames that see it with 3 core markers: one that stays put (its median distance to its
+    median place within ``tol`` mm) is merged with the core marker at that place (when
+    seldom seen with it); one that stays put as well as a marker does (within ``still``
+    mm) while the body turns by :data:`MIN_TURN_DEG` or more (a ghost, two markers'
+    images wrongly matched, moves with the body until it turns) is kept as a marker of its
+    own; any other is dropped. None: no core."""
     seen = np.isfinite(xyz).all(axis=-1)
     counts = np.array([seen[:, m].any(axis=1).sum() for m in markers])
     is_core = counts >= 0.25 * counts.max()
@@ -195,16 +205,23 @@ def _absorb(markers: list[list[int]], xyz: np.ndarray, tol: float) -> list[list[
             continue
         local = np.einsum("fji,fj->fi", R[ok], sample[ok] - t[ok])
         place = np.median(local, axis=0)
-        if np.median(np.linalg.norm(local - place, axis=1)) > tol:
+        drift = float(np.median(np.linalg.norm(local - place, axis=1)))
+        if drift > tol:
             continue  # not rigid with the core
         near = np.linalg.norm(layout - place, axis=1)
         j = int(np.argmin(near))
         overlap = int((seen[:, m].any(axis=1) & shown[:, j]).sum())
         if near[j] <= tol and overlap <= max(2.0, 0.25 * ok.sum()):
             out[j] += m
-        elif near.min() > 2 * tol:
+        elif near.min() > 2 * tol and drift <= still and _turned(R[ok]) >= MIN_TURN_DEG:
             out.append(list(m))
     return out
+
+
+def _turned(R: np.ndarray) -> float:
+    """The largest angle (degrees) between the rotations ``R`` (k, 3, 3) and the first."""
+    cos = (np.einsum("kij,ij->k", R, R[0]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max())
 
 
 def _components(edges: np.ndarray) -> list[list[int]]:

@@ -23,7 +23,6 @@ import itertools
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from openmocap.bodies.model import BodyPoses, RigidBody, check_bodies
 from openmocap.reconstruction.rigid import rigid_fit
@@ -142,7 +141,7 @@ class BodySolver:
         point within the gate (a point wanted by two markers goes to the nearer)."""
         bodies = np.flatnonzero(followed)
         steps = (self._age[bodies] + 1).astype(np.float64)
-        turn = Rotation.from_rotvec(self._w[bodies] * steps[:, None]).as_matrix()
+        turn = _matrix_from_rotvec(self._w[bodies] * steps[:, None])
         R = turn @ self._R[bodies]
         t = self._t[bodies] + self._v[bodies] * steps[:, None]
         pred = np.einsum("bij,bnj->bni", R, self._layout[bodies]) + t[:, None]  # (b, n, 3)
@@ -336,14 +335,14 @@ class BodySolver:
         quaternion = np.full((n_bodies, 4), np.nan)
         if ok.any():
             position[ok] = np.einsum("bij,bj->bi", R[ok], self._pivot[ok]) + t[ok]
-            quaternion[ok] = Rotation.from_matrix(R[ok]).as_quat()
+            quaternion[ok] = quaternion_from_matrix(R[ok])
             # Velocity from the last pose (only when it is recent: no coasting on old ones).
             recent = ok & (self._age <= 2)
             steps = (self._age[recent] + 1).astype(np.float64)[:, None]
             self._v[recent] = (t[recent] - self._t[recent]) / steps
             delta = R[recent] @ np.swapaxes(self._R[recent], 1, 2)
             if recent.any():
-                self._w[recent] = Rotation.from_matrix(delta).as_rotvec() / steps
+                self._w[recent] = _rotvec_from_matrix(delta) / steps
             fresh = ok & ~recent
             self._v[fresh] = 0.0
             self._w[fresh] = 0.0
@@ -353,3 +352,49 @@ class BodySolver:
         poses = BodyPoses(self._template.ids, self._template.names, position, quaternion,
                           np.where(ok, residual, np.nan), markers, ok.copy())
         return poses, assigned
+
+
+def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions x, y, z, w (w >= 0) of proper rotation matrices (..., 3, 3)
+    (as scipy's ``Rotation.from_matrix(R).as_quat()``, without its checks: fast on a few)."""
+    R = np.asarray(R, np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    cands = np.stack([
+        np.stack([1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0],
+                  R[..., 0, 2] + R[..., 2, 0], R[..., 2, 1] - R[..., 1, 2]], axis=-1),
+        np.stack([R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22,
+                  R[..., 1, 2] + R[..., 2, 1], R[..., 0, 2] - R[..., 2, 0]], axis=-1),
+        np.stack([R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
+                  1 - m00 - m11 + m22, R[..., 1, 0] - R[..., 0, 1]], axis=-1),
+        np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1], 1 + m00 + m11 + m22], axis=-1),
+    ], axis=-2)  # (..., 4, 4): row k is 4 q_k q (scaled); the largest diagonal is stable
+    diag = np.stack([1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22,
+                     1 + m00 + m11 + m22], axis=-1)
+    k = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:] < 0, -q, q)
+
+
+def _rotvec_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors (rad) of rotation matrices (..., 3, 3)."""
+    q = quaternion_from_matrix(R)
+    s = np.linalg.norm(q[..., :3], axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 3])
+    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+    return q[..., :3] * scale[..., None]
+
+
+def _matrix_from_rotvec(v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices of rotation vectors (..., 3), rad (Rodrigues)."""
+    v = np.asarray(v, np.float64)
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * K + b * (K @ K)
