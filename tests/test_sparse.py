@@ -263,3 +263,14 @@ def test_a_capture_killed_mid_take_leaves_a_take_that_processes(tmp_path: Path) 
     out = tmp_path / "killed.trc"
     assert main(["process", str(take), "-o", str(out), "--quiet"]) == 0
     assert out.read_text().count("\n") >= opened.n_frames
+
+
+def test_a_chunk_of_a_sparse_take_is_that_chunk_of_the_png_take(rendered: Path) -> None:
+    """What ``batch --chunks`` runs on each worker reads a sparse take from the chunk's
+    first frame, as it reads PNG folders."""
+    from openmocap.processing import process_chunk
+
+    chunks = [process_chunk(rendered / storage, 23, 51) for storage in ("png", "sparse")]
+    assert chunks[0].names == chunks[1].names and chunks[0].xyz.shape[0] == 28
+    np.testing.assert_array_equal(chunks[0].xyz, chunks[1].xyz)
+    assert np.isfinite(chunks[1].xyz).any()
