@@ -37,7 +37,7 @@ from openmocap.bodies.solve import BodySolver
 from openmocap.cameras.synthetic import synthetic_rig_cameras
 from openmocap.core import Core, warm_up
 from openmocap.output.natnet import protocol as nn
-from openmocap.output.natnet.command import NatNetSink
+from openmocap.output.natnet.command import LIVE_BACKLOG, NatNetSink
 from openmocap.output.natnet.server import NatNetServer
 from openmocap.recording import LatencyStats, LiveCapture
 from openmocap.settings import Settings
@@ -130,6 +130,9 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--cameras", type=int, default=8)
     parser.add_argument("--rate", type=float, default=100.0)
+    parser.add_argument("--backlog", type=int, default=LIVE_BACKLOG,
+                        help=f"frames the live pipeline may fall behind before it skips "
+                             f"(default {LIVE_BACKLOG}, as stream --source; capture's: 200)")
     args = parser.parse_args()
 
     logging.getLogger("openmocap").setLevel(logging.ERROR)
@@ -140,7 +143,7 @@ def main() -> int:
         camera.open()
     labels = first_frame_labels(cameras[0].scene)
     capture = LiveCapture(cameras, None, args.rate, mode="index", duration=args.seconds,
-                          live=True)
+                          live=True, live_backlog=args.backlog)
     core = Core(capture.feeds, calibration, labels, Settings(), "the synthetic rig",
                 "the synthetic rig")
     warm_up(core.settings, cameras)
@@ -153,8 +156,8 @@ def main() -> int:
         raise SystemExit("the loopback client did not connect")
     sink = NatNetSink(server, args.rate, solver, 1.0, capture.feed, owns_feed=True)
     print(f"natnet latency: {args.cameras} cameras at {args.rate:g} Hz, {len(bodies)} bodies, "
-          f"{len(table.names)} markers, {args.seconds:g} s live, one client on {LOOPBACK}",
-          flush=True)
+          f"{len(table.names)} markers, {args.seconds:g} s live, one client on {LOOPBACK}, "
+          f"live backlog {args.backlog} frames", flush=True)
     errors: list[BaseException] = []
 
     def run_live() -> None:

@@ -36,6 +36,10 @@ from openmocap.output.natnet.server import (
 from openmocap.types import MM_PER_UNIT, Markers3D
 
 EXIT_OK = 0
+LIVE_BACKLOG = 2
+"""Frames a live stream's pipeline may fall behind its cameras before it skips some: a
+pose that waited in a queue is of no use to a drone's controller (capture, which records
+every frame anyway, lets its live TRC fall 200 behind)."""
 
 
 def add_natnet_arguments(parser: argparse.ArgumentParser, *, required: bool = False) -> None:
@@ -91,6 +95,9 @@ def add_parser(subparsers: Any) -> None:
     stream.add_argument("--duration", type=float, default=None,
                         help="--source: seconds to serve (default: until Ctrl-C)")
     stream.add_argument("--frames", type=int, default=None, help="frames to serve")
+    stream.add_argument("--max-backlog", type=int, default=LIVE_BACKLOG, metavar="N",
+                        help="--source: frames the pipeline may fall behind before it skips "
+                             f"to the newest (default {LIVE_BACKLOG})")
     stream.add_argument("--quiet", action="store_true", help="no progress or summary output")
     add_natnet_arguments(stream, required=True)
     stream.set_defaults(func=run_stream)
@@ -329,6 +336,8 @@ def _stream_live(args: argparse.Namespace, say: Callable[[str], None]) -> int:
     for flag, value in (("--duration", args.duration), ("--rate", args.rate)):
         if value is not None and not value > 0:
             raise InputError(flag, f"must be positive, got {value}")
+    if args.max_backlog < 1:
+        raise InputError("--max-backlog", f"must be at least 1, got {args.max_backlog}")
     if args.cameras is not None and args.cameras < 1:
         raise InputError("--cameras", f"must be at least 1, got {args.cameras}")
     for name in ("size", "exposure", "v100_config", "product_id", "v100_threshold"):
@@ -351,7 +360,8 @@ def _stream_live(args: argparse.Namespace, say: Callable[[str], None]) -> int:
         raise
     try:
         capture = LiveCapture(rig.cameras, None, rate, mode=rig.mode, duration=args.duration,
-                              max_frames=args.frames, live=True, on_event=say)
+                              max_frames=args.frames, live=True, on_event=say,
+                              live_backlog=args.max_backlog)
         core = Core(capture.feeds, rig.calibration, rig.labels, settings,
                     str(args.calibration or "the synthetic rig"),
                     str(args.labels or "the synthetic rig"))
