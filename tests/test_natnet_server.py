@@ -192,8 +192,8 @@ def flood(port: int, stop: threading.Event, sent: list[int]) -> None:
 
 
 def test_disconnects_late_joins_and_a_flood_leave_the_stream_alone() -> None:
-    """Client A reads every frame while client C vanishes mid-stream (socket closed, no
-    goodbye), client B joins mid-stream and a flood hits the command port. The capture
+    """Client A reads every frame while client C leaves mid-stream (a disconnect message,
+    its socket closed), client B joins mid-stream and a flood hits the command port. The capture
     submits frames at most 20 ahead of what A has read (as a camera slower than the
     network would), and never waits on the server."""
     n_frames = 400
@@ -216,7 +216,8 @@ def test_disconnects_late_joins_and_a_flood_leave_the_stream_alone() -> None:
         def on_a(k: int) -> None:
             ahead.release()
             if k == 50:
-                c.close()  # C vanishes
+                c.send(nn.NAT_DISCONNECT)  # C says goodbye and vanishes
+                c.close()
                 flooder.start()
             if k == 100:
                 join_now.set()
@@ -252,3 +253,4 @@ def test_disconnects_late_joins_and_a_flood_leave_the_stream_alone() -> None:
     assert b.frames and b.frames == list(range(b.frames[0], n_frames)) and b.frames[0] < 400
     assert server.stats.dropped == 0 and server.stats.frames_sent == n_frames
     assert flooded[0] > 0 and server.stats.malformed > 0 and server.stats.ignored > 0
+    assert server.stats.disconnects == 1 and server.stats.connects == 3
