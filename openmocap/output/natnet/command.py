@@ -181,12 +181,14 @@ def summary(server: NatNetServer) -> str:
     """One line: what the server sent, to whom, and what it lost."""
     stats = server.stats
     counts = server.latency.counts
-    p50, p99 = (server.latency.quantile(counts, q) * 1e3 for q in (0.5, 0.99))
-    return (f"natnet: {stats.frames_sent} of {stats.submitted} frames sent ({stats.packets_sent}"
+    line = (f"natnet: {stats.frames_sent} of {stats.submitted} frames sent ({stats.packets_sent}"
             f" packets, {stats.connects} client(s) connected, {len(server.clients)} at the "
             f"end); {stats.dropped} dropped for a full queue, {stats.refused} sends refused, "
-            f"{stats.malformed} malformed and {stats.ignored} ignored command packets; "
-            f"arrival to sent p50 {p50:.1f} ms, p99 {p99:.1f} ms")
+            f"{stats.malformed} malformed and {stats.ignored} ignored command packets")
+    if counts.sum():
+        p50, p99 = (server.latency.quantile(counts, q) * 1e3 for q in (0.5, 0.99))
+        line += f"; arrival to sent p50 {p50:.1f} ms, p99 {p99:.1f} ms"
+    return line
 
 
 # stream -----------------------------------------------------------------------------------
