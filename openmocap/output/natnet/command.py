@@ -108,10 +108,11 @@ def add_parser(subparsers: Any) -> None:
 
 def open_server(args: argparse.Namespace, m_per_unit: float = 0.001, *,
                 paced: bool = False, names: list[str] | None = None, solve: bool = True,
-                ) -> tuple[NatNetServer, Any]:
+                serve: bool = True) -> tuple[NatNetServer, Any]:
     """A started :class:`NatNetServer` on the ports asked for (an :class:`InputError`
     naming a port in use) serving the bodies of ``--bodies`` (read and checked), and
-    their solver (None without bodies, or without ``solve``)."""
+    their solver (None without bodies, or without ``solve``). ``serve=False`` binds the
+    ports only: :meth:`NatNetServer.serve` answers later."""
     bodies: list = []
     solver = None
     if args.bodies is not None:
@@ -127,7 +128,8 @@ def open_server(args: argparse.Namespace, m_per_unit: float = 0.001, *,
     server = NatNetServer(encoder, host=args.host, command_port=args.port_command,
                           data_port=args.port_data, multicast_group=args.multicast,
                           multicast_interface=args.multicast_interface, paced=paced)
-    return server.start(), solver
+    server.bind()
+    return (server.serve() if serve else server), solver
 
 
 def _solver(bodies: list, rate: float) -> Any:
@@ -254,8 +256,9 @@ def _stream_take(args: argparse.Namespace, say: Callable[[str], None]) -> int:
         from openmocap.bodies.model import read_bodies
 
         bodies = read_bodies(args.bodies)  # bad bodies: one line before any processing
-    # the ports first: one in use is said at once, not after the processing
-    server, _ = open_server(args, paced=not args.realtime, solve=False)
+    # the ports first: one in use is said at once, not after the processing; clients
+    # that connect meanwhile are answered once the take's model is known
+    server, _ = open_server(args, paced=not args.realtime, solve=False, serve=False)
     try:
         with tempfile.TemporaryDirectory(prefix="openmocap-stream-") as folder:
             out = Path(folder) / "take.trc"
@@ -272,6 +275,7 @@ def _stream_take(args: argparse.Namespace, say: Callable[[str], None]) -> int:
         say(f"stream: warning: {warning}")
     server.encoder.m_per_unit = MM_PER_UNIT.get(table.units, 1.0) / 1000.0
     server.declare(table.names)
+    server.serve()
     # process --bodies puts the bodies' markers first, as named columns
     body_markers = [m for b in bodies for m in b.markers]
     columns = np.array([body_markers.index(n) if n in body_markers else -1

@@ -208,6 +208,11 @@ class NatNetServer:
     def start(self) -> NatNetServer:
         """Bind the ports and start serving (the actual ports, if 0 was asked, are in
         :attr:`command_port` and :attr:`data_port`)."""
+        return self.bind().serve()
+
+    def bind(self) -> NatNetServer:
+        """Bind the ports (an :class:`InputError` naming one in use), not answering yet:
+        what clients send waits in the socket until :meth:`serve`."""
         command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         _bind(command, self.host, self.command_port, "--port-command")
         if self.multicast_group is None:
@@ -228,6 +233,10 @@ class NatNetServer:
         command.settimeout(0.2)
         self.command_port = command.getsockname()[1]
         self._command, self._data = command, data
+        return self
+
+    def serve(self) -> NatNetServer:
+        """Start answering clients and sending frames (after :meth:`bind`)."""
         self._threads = [threading.Thread(target=self._serve_commands, daemon=True,
                                           name="natnet-commands"),
                          threading.Thread(target=self._send_frames, daemon=True,
