@@ -90,7 +90,7 @@ def accuracy(frames: int) -> None:
             if main(["bodies", str(take), "-o", str(toml), "--quiet"]) != 0:
                 print(f"{label}: no bodies found")
                 continue
-            for smoothing in ("0.03", "0"):
+            for smoothing in ("0.05", "0"):
                 out = take.with_name(f"{take.name}_{smoothing}.trc")
                 main(["process", str(take), "-o", str(out), "--bodies", str(toml),
                       "--body-smoothing", smoothing, "--quiet"])

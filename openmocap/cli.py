@@ -133,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "and name their markers")
     process.add_argument("--body-smoothing", type=float, default=None, metavar="S",
                          help="smooth the bodies' poses over S seconds each side (default "
-                         "0.03; 0: the per-frame poses, as streamed live)")
+                         "0.05; 0: the per-frame poses, as streamed live)")
     _settings_arguments(process)
     process.add_argument("--quiet", action="store_true", help="no progress output")
     process.set_defaults(func=_process)

@@ -227,11 +227,12 @@ def process_take(
                              mean_residual=residuals.mean, unusable=problem)
     collector = _Collector(core.names)
     core.marker_model = marker_model
-    core.keep_tentative = naming
+    # Naming and bodies use every sample of a track, those before it was confirmed too.
+    core.keep_tentative = naming or bool(body_defs)
     summary = core.run([collector], each_frame)
     names, xyz, residual = collector.table()
     seen_by = collector.cameras(len(rig))
-    if naming and isinstance(core.reconstructor, TrackingReconstructor):
+    if core.keep_tentative and isinstance(core.reconstructor, TrackingReconstructor):
         core.reconstructor.backfill(xyz, residual, seen_by)
     decode = sum(c.decode_seconds for c in cameras)
     result = write_markers(

@@ -21,9 +21,9 @@ TAKES = {
     "issue": (3, 0, 1.0, 300),  # bodies, seed, speed, frames
     "fast": (3, 4, 2.0, 200),
 }
-ROTATION_DEG = {"issue": 0.3, "fast": 0.4}
-"""The issue's limit on its take; twice as fast (4 times the angular acceleration), the 30 ms
-smoothing has less to average: measured 0.32 deg on the fast take."""
+ROTATION_DEG = {"issue": 0.3, "fast": 0.35}
+"""The issue's limit on its take; twice as fast (4 times the angular acceleration), its
+per-frame poses are noisier (0.55 deg, against 0.40): measured 0.28 deg smoothed."""
 
 
 @pytest.fixture(scope="module", params=sorted(TAKES))

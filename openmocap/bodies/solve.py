@@ -35,6 +35,9 @@ MAX_RESIDUAL_MM = 2.0
 GATE_MM = 25.0
 """How far a followed marker may be from its predicted place (mm), one frame after the last
 pose; it grows with the frames since then."""
+NEAR_MM = 100.0
+"""A body lost for :data:`HOLD_FRAMES` frames at most is looked for this near (plus its gate and
+its own size) to where it was heading."""
 HOLD_FRAMES = 10
 """A body lost for longer than this many frames is identified afresh."""
 
@@ -111,10 +114,11 @@ class BodySolver:
         if names is not None and n_pts:
             hint = np.fromiter((self._index.get(n, -1) for n in names), np.int64, n_pts)
             hint[~valid] = -1
-            for p in np.flatnonzero(hint >= 0):  # only named points: usually none
-                g = hint[p]
-                b = int(np.searchsorted(self._start, g, side="right") - 1)
-                match[b, g - self._start[b]] = p
+            named = np.flatnonzero(hint >= 0)
+            if len(named):
+                g = hint[named]
+                b = np.searchsorted(self._start, g, side="right") - 1
+                match[b, g - self._start[b]] = named
         followed = self._age <= HOLD_FRAMES
         if followed.any() and n_pts:
             self._follow(pts, valid, match, followed)
@@ -240,12 +244,25 @@ class BodySolver:
 
     def _identify(self, pts: np.ndarray, free: np.ndarray, lost: np.ndarray, match: np.ndarray,
                   R: np.ndarray, t: np.ndarray, residual: np.ndarray, ok: np.ndarray) -> None:
-        """Find the ``lost`` bodies among the ``free`` points by their distance signature."""
+        """Find the ``lost`` bodies among the ``free`` points by their distance signature; a
+        body lost in the last :data:`HOLD_FRAMES` frames is looked for near where it was
+        heading only (within :data:`NEAR_MM` and its gate, from its layout's reach)."""
         P = pts[free]
-        E = np.linalg.norm(P[:, None] - P[None], axis=-1)
+        E_all = np.linalg.norm(P[:, None] - P[None], axis=-1)
         tol = self.tolerance
         hyps: list[tuple[int, np.ndarray, float]] = []  # (body, match (n,) in pts, residual)
+        all_free = free
         for b in lost:
+            free, E = all_free, E_all
+            if self._age[b] <= HOLD_FRAMES:
+                steps = float(self._age[b] + 1)
+                centroid = self._layout[b, self._slot[b]].mean(axis=0)
+                reach = np.linalg.norm(self._layout[b, self._slot[b]] - centroid, axis=1).max()
+                centre = self._R[b] @ centroid + self._t[b] + self._v[b] * steps
+                near = np.linalg.norm(P - centre, axis=1) <= reach + NEAR_MM + GATE_MM * steps
+                if near.sum() < 3:
+                    continue
+                free, E = all_free[near], E_all[np.ix_(near, near)]
             D = self._dist[b]
             tri = self._triples[b]
             found = []

@@ -12,8 +12,8 @@ from openmocap.bodies.model import RigidBody
 from openmocap.bodies.solve import BodySolver
 from openmocap.labels.names import is_unnamed
 
-SMOOTH_S = 0.03
-"""Default half-window of :func:`smooth_poses`, s (3 frames each side at 100 Hz)."""
+SMOOTH_S = 0.05
+"""Default half-window of :func:`smooth_poses`, s (5 frames each side at 100 Hz)."""
 
 
 @dataclass
@@ -92,9 +92,10 @@ def smooth_poses(poses: TablePoses, rate: float, seconds: float = SMOOTH_S) -> T
     run's ends, the pose itself when the run is shorter than 3 frames). The rotation is
     fitted as the rotation vectors relative to the frame's own. ``seconds`` 0: unchanged.
 
-    Per-frame solving noise is white (independent from frame to frame), so a 7-frame
-    quadratic fit divides its standard deviation by about 1.7, and follows a motion of
-    constant acceleration (linear or angular) exactly.
+    Per-frame solving noise is white (independent from frame to frame), so a quadratic fit
+    over 7 frames divides its standard deviation by about 1.7, over 11 frames (the default
+    at 100 Hz) by about 2, and follows a motion of constant acceleration (linear or
+    angular) exactly.
     """
     h = int(round(seconds * rate))
     if h < 1:
