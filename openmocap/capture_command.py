@@ -45,9 +45,15 @@ def _floor(args: argparse.Namespace, settings: Settings) -> int | None:
         return None
     from openmocap.cameras.sparse import check_floor, default_floor
 
-    if args.floor is not None:
-        return check_floor(args.floor)
-    return default_floor(int(settings.detection.threshold))
+    threshold = int(settings.detection.threshold)
+    if args.floor is None:
+        return default_floor(threshold)
+    floor = check_floor(args.floor)
+    if floor > threshold + 1 and not args.no_live:
+        raise InputError("--floor", f"{floor} is above the detection threshold ({threshold}) + 1:"
+                         " the live pipeline would miss the pixels between (lower it, or "
+                         "--no-live)")
+    return floor
 
 
 def add_parser(subparsers: Any) -> None:

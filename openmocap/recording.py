@@ -50,6 +50,10 @@ from openmocap.types import Frame, Markers3D
 log = logging.getLogger(__name__)
 
 FORMATS = ("sparse", "png", "ffv1")
+FRAME_BACKLOG_S = 2.0
+"""Seconds of whole frames the live pipeline may fall behind before groups are skipped."""
+SPARSE_BACKLOG_S = 30.0
+"""The same for sparse frames (:class:`LiveCapture`)."""
 DEFAULT_BUFFER_BYTES = 1 << 30
 FRAME_NAME = "frame_{:06d}.png"
 SUMMARY_FILE = "capture.toml"
@@ -201,8 +205,8 @@ class TakeRecorder:
         self.rate = float(rate)
         self.fmt = fmt
         self.params = _png_params(png_compression)
-        if fmt == "sparse" and floor is None:
-            raise ValueError("sparse frames need a floor")
+        if (fmt == "sparse") != (floor is not None):
+            raise ValueError("sparse frames need a floor, the other formats none")
         self.floor = None if floor is None else check_floor(floor)
         self._sparse: dict[str, SparseWriter] = {}
         self.buffer_bytes = int(buffer_bytes)
@@ -286,7 +290,8 @@ class TakeRecorder:
                 return
             items = self._release_held(camera, index, now)
             w, h = record.size
-            nbytes = w * h
+            nbytes = (frame.runs.nbytes + frame.values.nbytes if isinstance(frame, SparseFrame)
+                      else w * h)
             if self._queued_bytes + nbytes > self.buffer_bytes:
                 record.writer_drops += 1
                 items.append(_Item(camera, index, None, now, 0))
@@ -484,6 +489,9 @@ class FeedCamera(Camera):
                 return None
             group = self.queue.popleft()
         frame = group.frames.get(self.name)
+        if isinstance(frame, SparseFrame):  # its runs go to detection as they are
+            return SparseFrame(self.name, group.index, group.index / self.rate, frame.runs,
+                               frame.values, frame.size, frame.floor)
         image = self._black if frame is None else frame.image
         return Frame(self.name, group.index, group.index / self.rate, image)
 
@@ -742,7 +750,10 @@ class LiveCapture:
     live : build :attr:`feeds` for a :class:`~openmocap.core.Core`. The live pipeline
         gets a group only while it is at most ``live_backlog`` groups behind and the
         capture at most ``live_max_lag`` seconds behind real time (a source that
-        slows down when the computer is busy): the recording comes first.
+        slows down when the computer is busy): the recording comes first. By default
+        the backlog is 2 s of groups of whole frames, or 30 s of sparse frames (a few
+        kB each: a busy spell of the computer delays the live markers without losing
+        any).
     max_wait : seconds to wait for a late camera before counting its frame dropped
         (default 5 for synchronous cameras, which never drop one, 0.25 for free-running).
     on_event : one-line messages (a camera lost, the disk falling behind).
@@ -751,7 +762,7 @@ class LiveCapture:
     def __init__(self, cameras: Sequence[Camera], recorder: TakeRecorder | None, rate: float, *,
                  mode: str = "index", duration: float | None = None,
                  max_frames: int | None = None, live: bool = False,
-                 live_backlog: int = 200, live_max_lag: float = 0.5,
+                 live_backlog: int | None = None, live_max_lag: float = 0.5,
                  max_wait: float | None = None,
                  on_event: EventCallback | None = None,
                  on_group: Callable[[Group], None] | None = None) -> None:
@@ -770,6 +781,10 @@ class LiveCapture:
         self.sync = FrameSync([c.name for c in self.cameras], rate, mode=mode,
                               max_wait=max_wait, max_groups=self.limit,
                               max_ahead=max(int(self.rate), 10))
+        if live_backlog is None:
+            sparse = recorder is not None and recorder.floor is not None
+            live_backlog = max(1, round(self.rate * (SPARSE_BACKLOG_S if sparse else
+                                                     FRAME_BACKLOG_S)))
         self.feed = LiveFeed(self.cameras, rate, live_backlog, self.sync.clock) \
             if live else None
         self.live_max_lag = live_max_lag
@@ -824,12 +839,19 @@ class LiveCapture:
 
     def _read(self, camera: Camera) -> None:
         name = camera.name
+        # Recording sparse frames: each image becomes its runs at once, in its camera's
+        # thread, so that what waits for the sync, the disk and the live pipeline is a few
+        # kB a frame, not the whole image (and detection works on the runs).
+        floor = self.recorder.floor if self.recorder is not None else None
         try:
             while not self._stop.is_set():
                 frame = camera.grab()
                 if frame is None:
                     self.sync.end(name, "ended")
                     return
+                if floor is not None and type(frame) is Frame:
+                    frame = SparseFrame.from_image(frame.camera, frame.index, frame.timestamp,
+                                                   frame.image, floor)
                 self.sync.push(frame)
             self.sync.end(name, "ended")
         except Exception as err:  # any failure of one camera is that camera's loss
