@@ -48,7 +48,6 @@ import numpy as np
 
 from openmocap.errors import InputError
 from openmocap.output.natnet import protocol as nn
-from openmocap.recording import LatencyStats
 
 DEFAULT_COMMAND_PORT = 1510
 DEFAULT_DATA_PORT = 1511
@@ -186,6 +185,8 @@ class NatNetServer:
         self.inline = inline
         self._send_lock = threading.Lock()
         self.stats = ServerStats()
+        from openmocap.recording import LatencyStats  # not at import: the CLI's parser
+
         self.latency = LatencyStats()
         """Per frame: from its arrival (camera data reaching the host) to its last packet
         leaving the socket."""
@@ -285,6 +286,24 @@ class NatNetServer:
         self.encoder.declare(names)
         self._model = self.encoder.model
         self._model_packet = nn.model_definitions(self._model)
+
+    def set_encoder(self, encoder: nn.FrameEncoder) -> None:
+        """Serve ``encoder``'s model from the next frame on (a live session's bodies or
+        names changed); clients asking for the model definitions get it at once. Frames
+        still queued, made for the old model, are dropped (counted)."""
+        with self._send_lock:  # not while a frame is being encoded
+            self.encoder = encoder
+            self._model = encoder.model
+            self._model_packet = nn.model_definitions(encoder.model)
+            stop = False
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    if self._queue.get_nowait() is _STOP:
+                        stop = True
+                    else:
+                        self.stats.dropped += 1
+            if stop:
+                self._put_dropping_oldest(_STOP)
 
     def server_info(self) -> bytes:
         """The server description packet this server answers a connect with."""
