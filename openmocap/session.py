@@ -47,6 +47,7 @@ from openmocap.errors import InputError
 from openmocap.labels.model import MarkerModel, load_model
 from openmocap.labels.names import is_unnamed
 from openmocap.output.base import MarkerSink, MarkerWriter
+from openmocap.output.natnet.live import LiveNatNet, NatNetStatus
 from openmocap.plugins import load_class
 from openmocap.settings import Settings
 from openmocap.skeleton import Skeleton
@@ -444,6 +445,7 @@ class Session:
         self._model_source = "learned live"
         self._learn_count = 0
         self.bodies = LiveBodies(MM_PER_UNIT.get(calibration.units, 1.0), self.rate, self._say)
+        self._natnet = LiveNatNet(self._say, PLACEHOLDER)
         if labels:
             self._set_labels(labels)
 
@@ -459,7 +461,9 @@ class Session:
         self._worker.start()
 
     def close(self) -> None:
-        """Finish any recording (saved), stop capturing, close the cameras. Idempotent."""
+        """Finish any recording (saved), stop capturing, close the cameras, stop serving
+        NatNet. Idempotent."""
+        self._natnet.stop()
         if self._worker is None or self._closed:
             self._closed = True
             return
@@ -819,6 +823,30 @@ class Session:
     def load_bodies(self, path: str | Path) -> list[RigidBody]:
         """Track a ``bodies.toml``'s bodies instead of the current ones."""
         return self.bodies.load(path)
+
+    # ----------------------------------------------------------------------------------------
+    # NatNet: every processed frame to NatNet clients, as capture --natnet (a LiveNatNet)
+
+    def start_natnet(self, host: str = "127.0.0.1", command_port: int = 1510,
+                     data_port: int = 1511, multicast: str | None = None) -> NatNetStatus:
+        """Serve the live markers (named as here), the unlabelled ones and the bodies'
+        poses to NatNet clients on ``host``'s UDP ports, by unicast to each client or to
+        the ``multicast`` group; the model follows the labels and bodies. An
+        :class:`InputError` (one line: a port in use, a bad address) starts nothing."""
+        shown = _without_placeholder(self._last[0] if self._last is not None else None)
+        return self._natnet.start(
+            host=host, command_port=command_port, data_port=data_port, multicast=multicast,
+            m_per_unit=MM_PER_UNIT.get(self.calibration.units, 1.0) / 1000.0,
+            bodies=self.bodies.bodies, names=[] if shown is None else shown.names)
+
+    def stop_natnet(self) -> NatNetStatus | None:
+        """Stop serving NatNet (the ports are free again); the final status, or None."""
+        return self._natnet.stop()
+
+    @property
+    def natnet(self) -> NatNetStatus:
+        """Serving or not, where, the clients connected, the frames sent and dropped."""
+        return self._natnet.status
 
     # ----------------------------------------------------------------------------------------
     # Settings and calibration
@@ -1447,7 +1475,10 @@ class Session:
         """In the capture thread, after each frame: keep what the preview and the
         calibration need (cheap: references and small copies)."""
         self.bodies.mm_per_unit = MM_PER_UNIT.get(self.calibration.units, 1.0)
-        self.bodies.solve(views[0].index, markers)
+        bodies, poses, assigned = self.bodies.solve_frame(views[0].index, markers)
+        if self._natnet.serving:  # sends at once or queues: never waits for a client
+            self._natnet.submit(views[0].index, markers, self.rate,
+                                self.bodies.mm_per_unit / 1000.0, bodies, poses, assigned)
         self._last = (markers, views)
         self._preparing = None
         self._last_index = views[0].index

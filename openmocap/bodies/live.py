@@ -205,12 +205,19 @@ class LiveBodies:
 
     def solve(self, index: int, markers: Markers3D) -> BodyPoses | None:
         """Solve frame ``index``'s poses from its markers (the capture thread, every frame)."""
+        return self.solve_frame(index, markers)[1]
+
+    def solve_frame(self, index: int, markers: Markers3D
+                    ) -> tuple[list[RigidBody], BodyPoses | None, np.ndarray | None]:
+        """:meth:`solve`, with the bodies solved for and the solver's ``assigned`` (per
+        marker, its index among the bodies' markers in order, or -1; None: not solved)."""
         with self._lock:
             bodies = self._bodies
             if not bodies:
-                return None
+                return bodies, None, None
             solver = self._solver
         poses = BodyPoses.untracked(bodies)
+        assigned = None
         if not self._broken:
             try:
                 if solver is None:
@@ -220,7 +227,8 @@ class LiveBodies:
                             self._solver = solver
                 if solver is not None:
                     xyz = np.asarray(markers.xyz, np.float64) * self.mm_per_unit
-                    poses, _ = solver.solve(xyz, np.asarray(markers.names, dtype=object))
+                    poses, assigned = solver.solve(xyz, np.asarray(markers.names,
+                                                                   dtype=object))
             except Exception as err:  # the capture goes on; the operator is told once
                 self._broken = True
                 self._say("error", f"rigid bodies: the solver failed ({type(err).__name__}: "
@@ -228,7 +236,7 @@ class LiveBodies:
         with self._lock:
             if self._bodies is bodies:
                 self._poses = (index, poses)
-        return poses
+        return bodies, poses, assigned
 
     def _make_solver(self, bodies: list[RigidBody]) -> Any:
         """A :class:`~openmocap.bodies.solve.BodySolver` for ``bodies`` (None while that
