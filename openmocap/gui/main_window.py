@@ -16,6 +16,7 @@ from PySide6 import QtCore, QtGui, QtWidgets
 from openmocap.errors import InputError, UnusableResult
 from openmocap.gui.camera_window import CameraWindow
 from openmocap.gui.label_dialog import LabelDialog
+from openmocap.gui.natnet_dialog import NatNetDialog, NatNetOptions, status_text
 from openmocap.gui.parameters import ParametersPanel
 from openmocap.gui.preview3d import Preview3D
 from openmocap.session import PICK_PX, Job, Message, Session, Snapshot
@@ -198,6 +199,11 @@ class MainWindow(QtWidgets.QMainWindow):
                                          name="load_calibration")
         self.save_calibration_action = a("Save calibration…", self.save_calibration,
                                          name="save_calibration")
+        self.natnet_action = a("Stream to NatNet clients", self.toggle_natnet, tip="Serve the "
+                               "live markers and rigid bodies to NatNet clients (as Motive "
+                               "does)", checkable=True, name="natnet")
+        self.natnet_ports_action = a("NatNet ports…", self.natnet_ports, name="natnet_ports")
+        self.natnet_options = NatNetOptions()
         self.tile_action = a("Arrange windows", self.arrange, name="arrange")
         self.messages_action = a("Messages…", self.show_messages, name="messages")
         self.quit_action = a("Quit", self.close, "Ctrl+Q", name="quit")
@@ -223,6 +229,8 @@ class MainWindow(QtWidgets.QMainWindow):
                            self.delete_body_action, self.clear_selection_action])
         bodies.addSeparator()
         bodies.addActions([self.load_bodies_action, self.save_bodies_action])
+        stream = bar.addMenu("S&tream")
+        stream.addActions([self.natnet_action, self.natnet_ports_action])
         settings = bar.addMenu("&Settings")
         settings.addActions([self.settings_action, self.load_settings_action,
                              self.save_settings_action])
@@ -286,6 +294,11 @@ class MainWindow(QtWidgets.QMainWindow):
         bodies.setToolTip("Rigid bodies tracked in the newest frame, of those defined")
         self.statusBar().addPermanentWidget(bodies)
         self.bodies_label = bodies
+        self.natnet_label = QtWidgets.QLabel()
+        self.natnet_label.setObjectName("status_natnet")
+        self.natnet_label.setStyleSheet("padding: 0 6px;")
+        self.natnet_label.setToolTip("NatNet: the ports served, clients connected, frames sent")
+        self.statusBar().addPermanentWidget(self.natnet_label)
 
     def _sync_camera_windows(self) -> None:
         """One window per camera of the session (cameras come and go)."""
@@ -438,6 +451,7 @@ class MainWindow(QtWidgets.QMainWindow):
         defined = len(self.session.bodies.bodies)
         tracked = 0 if poses is None else int(poses.tracked.sum())
         self.bodies_label.setText(f"{tracked}/{defined} bodies" if defined else "")
+        self.natnet_label.setText(status_text(self.session.natnet))
         named, shown = self.session.name_counts()
         self.named_label.setText(f"{named}/{shown} named")
         self.named_label.setStyleSheet("padding: 0 6px;" + (
@@ -478,6 +492,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.record_action.setText("Stop recording" if recording else "Start recording")
         self.pause_action.setEnabled(not recording)
         self.pause_action.setChecked(self.session.paused)
+        self.natnet_action.setChecked(self.session.natnet.serving)
         defined = bool(self.session.bodies.bodies)
         for action in (self.rename_body_action, self.delete_body_action,
                        self.save_bodies_action):
@@ -744,6 +759,38 @@ class MainWindow(QtWidgets.QMainWindow):
         if path:
             self.session.output_folder = Path(path)
             self.statusBar().showMessage(f"Recordings go to {path}", 5000)
+
+    def toggle_natnet(self) -> None:
+        """Start serving NatNet on :attr:`natnet_options`, or stop; a port in use is one
+        line in the message bar, and nothing starts."""
+        if self.session.natnet.serving:
+            final = self.session.stop_natnet()
+            if final is not None:
+                self.show_message("info", f"NatNet stopped ({final.frames_sent:,} frames sent)")
+        else:
+            status = self._guard("NatNet", lambda: self.session.start_natnet(
+                **self.natnet_options.as_kwargs()))
+            if status:
+                where = status.multicast or "unicast"
+                self.show_message("info", f"Streaming to NatNet clients on {status.host}: "
+                                  f"command port {status.command_port}, data port "
+                                  f"{status.data_port} ({where})")
+        self._update_actions()
+        self.natnet_label.setText(status_text(self.session.natnet))
+
+    def natnet_ports(self, **options: object) -> None:
+        """Set where NatNet serves (``host``, ``command_port``, ``data_port``,
+        ``multicast``; a dialog asks when none is given); a server running moves there."""
+        if options:
+            for key, value in options.items():
+                if not hasattr(self.natnet_options, key):
+                    raise TypeError(f"no NatNet option {key!r}")
+                setattr(self.natnet_options, key, value)
+        elif not NatNetDialog(self.natnet_options, self).exec():  # cancelled
+            return
+        if self.session.natnet.serving:
+            self.session.stop_natnet()
+            self.toggle_natnet()
 
     # ----------------------------------------------------------------------------------------
     # Settings, calibration, takes
