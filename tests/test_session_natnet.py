@@ -266,6 +266,16 @@ def test_the_model_follows_names_and_bodies_and_unlabelled_markers_go_unlabelled
     assert not served.serving and ports_free(ports)
 
 
+def test_a_bad_multicast_group_is_one_line_and_binds_nothing() -> None:
+    ports = free_udp_ports(2)
+    with pytest.raises(InputError) as caught:  # refused before any socket is made
+        LiveNatNet().start(host=LOOPBACK, command_port=ports[0], data_port=ports[1],
+                           multicast="10.1.2.3")
+    assert str(caught.value) == ("NatNet multicast group: 10.1.2.3 is not a multicast "
+                                 "group (224.0.0.0/4)")
+    assert ports_free(ports)
+
+
 def test_closing_the_session_stops_the_server(live: Session) -> None:
     ports = free_udp_ports(2)
     live.start_natnet(LOOPBACK, *ports)

@@ -88,7 +88,6 @@ class LiveNatNet:
         self._bodies: Sequence = ()
         self._error: str | None = None
         self._last = NatNetStatus()
-        self._make_frame: Callable[..., object] | None = None
 
     @property
     def serving(self) -> bool:
@@ -102,10 +101,9 @@ class LiveNatNet:
         model starts with ``bodies`` and the marker ``names`` known now; ``m_per_unit``
         converts the markers' units to metres. An :class:`InputError` (one line: a port in
         use, a bad address) starts nothing."""
-        from openmocap.output.natnet.server import NatNetServer, make_frame
+        from openmocap.output.natnet.server import NatNetServer
 
         self.stop()
-        self._make_frame = make_frame
         names = [n for n in names if n != self._hidden]
         try:
             server = NatNetServer(_encoder(bodies, m_per_unit, names), host=host,
@@ -154,6 +152,8 @@ class LiveNatNet:
         server = self._server
         if server is None or self._error is not None:
             return
+        from openmocap.output.natnet.server import make_frame  # loaded: a server runs
+
         try:
             names = list(markers.names)
             if self._hidden is not None and self._hidden in names:
@@ -171,7 +171,7 @@ class LiveNatNet:
                 self._bodies = tuple(bodies)
             if server.encoder.m_per_unit != m_per_unit:  # a new calibration's units
                 server.encoder.m_per_unit = float(m_per_unit)
-            server.submit(self._make_frame(index, markers, rate, math.nan, poses, assigned))
+            server.submit(make_frame(index, markers, rate, math.nan, poses, assigned))
         except Exception as err:  # the capture goes on; the operator is told once
             self._error = f"NatNet: frames no longer sent ({type(err).__name__}: {err})"
             self._say("error", self._error)
