@@ -15,11 +15,12 @@ from openmocap.bodies.model import read_bodies
 from openmocap.bodies.score import score_bodies
 from openmocap.cli import main
 from openmocap.output.trc import read_trc
+from openmocap.synthetic.bodies import render_body_take
 from openmocap.synthetic.take import load_ground_truth
 
 TAKES = {
-    "issue": (3, 0, 1.0, 300),  # bodies, seed, speed, frames
-    "fast": (3, 4, 2.0, 200),
+    "issue": (3, 0, 1.0, 300, None),  # bodies, seed, speed, frames, marker diameter (mm)
+    "fast": (3, 4, 2.0, 200, None),
 }
 ROTATION_DEG = {"issue": 0.3, "fast": 0.35}
 """The issue's limit on its take; twice as fast (4 times the angular acceleration), its
@@ -28,11 +29,14 @@ per-frame poses are noisier (0.55 deg, against 0.40): measured 0.28 deg smoothed
 
 @pytest.fixture(scope="module", params=sorted(TAKES))
 def processed(request, tmp_path_factory):
-    n, seed, speed, frames = TAKES[request.param]
-    root = tmp_path_factory.mktemp(f"bodies_{request.param}")
+    n, seed, speed, frames, diameter = TAKES[request.param]
+    root = tmp_path_factory.mktemp("bodies")
     take = root / "take"
-    assert main(["render", str(take), "--bodies", str(n), "--seed", str(seed), "--speed",
-                 str(speed), "--frames", str(frames), "--quiet"]) == 0
+    if diameter is None:
+        assert main(["render", str(take), "--bodies", str(n), "--seed", str(seed), "--speed",
+                     str(speed), "--frames", str(frames), "--quiet"]) == 0
+    else:
+        render_body_take(take, n, frames, 6, 100.0, seed, speed, marker_diameter=diameter)
     toml = root / "bodies.toml"
     assert main(["bodies", str(take), "-o", str(toml), "--quiet"]) == 0
     out = root / "out.trc"
@@ -41,11 +45,14 @@ def processed(request, tmp_path_factory):
 
 
 def test_rendered_take_is_the_issues(processed):
-    _, take, _, _ = processed
+    name, take, _, _ = processed
     gt = load_ground_truth(take)
     assert len(gt.cameras) == 6
     across = 2 * gt.radius[gt.drawn]
-    assert 2.0 <= np.percentile(across, 1) and np.percentile(across, 99) <= 4.0
+    if TAKES[name][4] is None:
+        assert 2.0 <= np.percentile(across, 1) and np.percentile(across, 99) <= 4.0
+    else:
+        assert np.percentile(across, 50) > 3.0
     assert not (take / "labels.toml").exists()  # nothing but the images to go by
 
 

@@ -37,7 +37,7 @@ reflection, or a marker lying still, whose distances say nothing of rigidity."""
 MAX_RIGID_SPREAD_MM = 5.0
 """Whatever the gap says: a pair whose distance spreads more than this is not rigid."""
 NOISE_FACTOR = 5.0
-"""The rigid threshold is at most this many times the rigid pairs' median spread."""
+"""The rigid threshold is at most this many times the tightest pairs' spread."""
 MIN_TURN_DEG = 30.0
 """A marker seen less often than the body's others joins it only if it kept its place while
 the body turned this much."""
@@ -88,23 +88,29 @@ def pair_statistics(xyz: np.ndarray, min_together: int) -> tuple[np.ndarray, ...
 
 
 def rigid_threshold(spreads: np.ndarray) -> float | None:
-    """The spread (mm) that separates rigid pairs from the rest: the geometric middle of
-    the widest gap between sorted log spreads with at least 3 pairs below it, or None when
-    no gap of :data:`MIN_GAP_RATIO` exists below :data:`MAX_RIGID_SPREAD_MM`."""
+    """The spread (mm) that separates rigid pairs from the rest.
+
+    The tightest pairs (the median of the 6 lowest spreads: one 4-marker body's pairs)
+    give the noise; the threshold is the geometric middle of the widest gap (at least
+    :data:`MIN_GAP_RATIO`) between sorted log spreads with 3 pairs or more below it, but
+    never above :data:`NOISE_FACTOR` times that noise nor :data:`MAX_RIGID_SPREAD_MM`
+    (without such a gap, those limits). None when fewer than 3 pairs are within it."""
     s = np.sort(spreads[np.isfinite(spreads)])
     s = np.maximum(s, 1e-3)
     if len(s) < 3:
         return None
-    if len(s) >= 3 and s[-1] <= MAX_RIGID_SPREAD_MM and s[-1] / s[0] < MIN_GAP_RATIO:
-        return float(s[-1] * 1.5)  # every pair rigid: one body alone in the take
-    logs = np.log(s)
-    gaps = np.diff(logs)
-    gaps[:2] = -np.inf  # at least 3 pairs below (a triangle)
-    gaps[s[:-1] > MAX_RIGID_SPREAD_MM] = -np.inf
-    k = int(np.argmax(gaps))
-    if not np.isfinite(gaps[k]) or gaps[k] < np.log(MIN_GAP_RATIO):
+    limit = min(NOISE_FACTOR * float(np.median(s[:6])), MAX_RIGID_SPREAD_MM)
+    threshold = limit
+    if len(s) > 3:
+        gaps = np.diff(np.log(s))
+        gaps[:2] = -np.inf  # at least 3 pairs below (a triangle)
+        gaps[s[:-1] > limit] = -np.inf
+        k = int(np.argmax(gaps))
+        if np.isfinite(gaps[k]) and gaps[k] >= np.log(MIN_GAP_RATIO):
+            threshold = min(float(np.sqrt(s[k] * s[k + 1])), limit)
+    if (s <= threshold).sum() < 3:
         return None
-    return float(min(np.sqrt(s[k] * s[k + 1]), MAX_RIGID_SPREAD_MM))
+    return threshold
 
 
 def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -> FoundBodies:
@@ -123,9 +129,8 @@ def find_bodies(xyz: np.ndarray, rate: float, tolerance: float = TOLERANCE_MM) -
     threshold = rigid_threshold(spread[iu][candidate[iu]])
     if threshold is None:
         return FoundBodies([], [], float("nan"), float("nan"))
-    noise = float(np.median(spread[candidate & (spread <= threshold)]))
-    threshold = min(threshold, NOISE_FACTOR * noise)
     rigid = candidate & (spread <= threshold)
+    noise = float(np.median(spread[rigid]))
     merge_tol = max(threshold, 4.0 * noise)
     seen = np.isfinite(xyz).all(axis=-1)
     first = np.where(seen.any(axis=0), np.argmax(seen, axis=0), len(xyz))

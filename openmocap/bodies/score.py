@@ -82,9 +82,10 @@ def score_bodies(take: str | Path, found: list[RigidBody], poses_csv: str | Path
     matched, gaps, coverage = [], [], []
     pos_err, rot_err, swaps = [], [], 0
     for b in range(n_true):
-        best = min(((signature_gap(f.layout, layouts[b]) if len(f.layout) == len(layouts[b])
-                     else (np.inf, ())), f) for f in found) if found else ((np.inf, ()), None)
-        (gap, perm), body = best[0], best[1]
+        tries = [((signature_gap(f.layout, layouts[b]) if len(f.layout) == len(layouts[b])
+                   else (np.inf, ())), f) for f in found]
+        (gap, perm), body = min(tries, key=lambda g: g[0][0]) if tries else ((np.inf, ()),
+                                                                              None)
         if body is None or gap > 5.0:
             matched.append(None)
             gaps.append(float(gap))

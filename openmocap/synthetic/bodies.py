@@ -212,9 +212,11 @@ def render_body_take(
     occlusion: bool = True,
     progress: Callable[[int, int], None] | None = None,
     overwrite: bool = False,
+    marker_diameter: float = MARKER_DIAMETER_MM,
 ) -> tuple[Path, BodyFlight]:
     """Film :func:`body_flight` with ``n_cameras`` (a ring around the volume), markers of
-    :data:`MARKER_DIAMETER_MM` (2-4 px across), the plates hiding markers (``occlusion``).
+    ``marker_diameter`` mm (the default: 2-4 px across), the plates hiding markers
+    (``occlusion``).
 
     Writes the take (no ``labels.toml``: bodies are found unlabelled), its
     ``ground_truth.npz``, ``ground_truth_bodies.npz`` (``names``, ``ids``, ``layouts``
@@ -234,7 +236,9 @@ def render_body_take(
     if n_cameras < 2:
         raise InputError("n_cameras", f"must be at least 2, got {n_cameras}")
     flight = body_flight(n_bodies, n_frames, rate, seed, speed)
-    style = replace(RenderStyle(), marker_diameter=MARKER_DIAMETER_MM)
+    if not (np.isfinite(marker_diameter) and marker_diameter > 0):
+        raise InputError("marker_diameter", f"must be positive, got {marker_diameter}")
+    style = replace(RenderStyle(), marker_diameter=float(marker_diameter))
     # The rig sees the whole volume, not only where this take's bodies went.
     corners = np.array(list(itertools.product(*[(0.0, 1.0)] * 3)))
     box = (corners - [0.5, 0.5, 0.0]) * VOLUME_MM
