@@ -51,6 +51,11 @@ def _bytes(folder: Path) -> int:
     return total
 
 
+def _manifests(folder: Path) -> int:
+    """Bytes of the take's TOML files (written before any frame)."""
+    return sum(f.stat().st_size for f in folder.glob("*.toml") if f.is_file())
+
+
 def writer_costs(n: int = 60) -> None:
     """ms per 640x480 synthetic frame for each way of writing it."""
     cameras, _ = synthetic_rig_cameras(1, realtime=False)
@@ -125,11 +130,16 @@ def main_soak() -> int:
     rss: list[float] = []
 
     def watch() -> None:
+        """RSS and bytes written every report_s; the RSS compared from the first line once
+        frames are written (before, the cameras are still being prepared)."""
         process = psutil.Process()
         while not done.wait(args.report_s):
-            rss.append(process.memory_info().rss / 2**20)
-            print(f"  {time.perf_counter() - wall0:6.0f} s: RSS {rss[-1]:6.0f} MiB, "
-                  f"{_bytes(take) / 2**20:8.1f} MiB written", flush=True)
+            written = _bytes(take) - _manifests(take)
+            now = process.memory_info().rss / 2**20
+            if written > 2**20:  # frames flow (the files' headers are written first)
+                rss.append(now)
+            print(f"  {time.perf_counter() - wall0:6.0f} s: RSS {now:6.0f} MiB, "
+                  f"{written / 2**20:8.1f} MiB of frames written", flush=True)
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
@@ -157,8 +167,9 @@ def main_soak() -> int:
         print(f"drops: {camera_drops} by the cameras, {writer_drops} by the writer")
         print(f"written: {disk / 1e6 / args.duration:.2f} MB/s ({args.format})")
         if len(rss) > 1:
-            print(f"RSS: {rss[0]:.0f} MiB at {args.report_s:g} s, {rss[-1]:.0f} MiB at the "
-                  f"last line ({rss[-1] / rss[0] - 1:+.1%}), at most {max(rss):.0f} MiB")
+            print(f"RSS: {rss[0]:.0f} MiB at the first line with frames written, "
+                  f"{rss[-1]:.0f} MiB at the last ({rss[-1] / rss[0] - 1:+.1%}), at most "
+                  f"{max(rss):.0f} MiB")
         print(f"writer lag: max {writer['max_lag_s'] * 1e3:.0f} ms, mean "
               f"{writer['mean_lag_s'] * 1e3:.1f} ms; queue max {writer['max_queued_frames']} "
               f"frames ({writer['max_queued_mb']:.0f} MB); drained in {writer['drain_s']:.2f} s "

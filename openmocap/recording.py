@@ -52,8 +52,9 @@ log = logging.getLogger(__name__)
 FORMATS = ("sparse", "png", "ffv1")
 FRAME_BACKLOG_S = 2.0
 """Seconds of whole frames the live pipeline may fall behind before groups are skipped."""
-SPARSE_BACKLOG_S = 30.0
-"""The same for sparse frames (:class:`LiveCapture`)."""
+SPARSE_BACKLOG_S = 10.0
+"""The same for sparse frames (:class:`LiveCapture`): ~6 kB a camera-frame of the
+synthetic rig (its clutter included), so 8 cameras' 10 s hold ~50 MB."""
 DEFAULT_BUFFER_BYTES = 1 << 30
 FRAME_NAME = "frame_{:06d}.png"
 SUMMARY_FILE = "capture.toml"
@@ -751,7 +752,7 @@ class LiveCapture:
         gets a group only while it is at most ``live_backlog`` groups behind and the
         capture at most ``live_max_lag`` seconds behind real time (a source that
         slows down when the computer is busy): the recording comes first. By default
-        the backlog is 2 s of groups of whole frames, or 30 s of sparse frames (a few
+        the backlog is 2 s of groups of whole frames, or 10 s of sparse frames (a few
         kB each: a busy spell of the computer delays the live markers without losing
         any).
     max_wait : seconds to wait for a late camera before counting its frame dropped

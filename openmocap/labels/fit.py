@@ -181,27 +181,68 @@ def robust_statistics(xyz: np.ndarray, max_frames: int = 1500) -> tuple[np.ndarr
     travelled together (the same for their positions, the lesser of the two); each (K, K),
     NaN where never together (a marker is seen in a frame where its 3 coordinates are
     finite). Over at most ``max_frames`` frames, evenly spaced."""
-    x = xyz[::max(1, -(-len(xyz) // max_frames))]
-    K = x.shape[1]
-    shape = (K, K)
-    med, spread = np.full(shape, np.nan), np.full(shape, np.nan)
-    low, high = np.full(shape, np.nan), np.full(shape, np.nan)
-    moved, travel = np.zeros(shape), np.zeros(shape)
-    if len(x) == 0 or K == 0:
-        return np.zeros(shape, np.int64), med, spread, low, high, moved, travel
-    seen = np.isfinite(x).all(axis=2)
-    together = seen.T.astype(np.float64)
-    n = np.rint(together @ together.T).astype(np.int64)
-    ia, ib = np.nonzero(np.triu(n > 0, 1))
-    xt, st = _by_marker(x, seen)
-    step = max(1, PAIR_BLOCK // len(x))
-    for s in range(0, len(ia), step):
-        a, b = ia[s:s + step], ib[s:s + step]
-        q1, q5, q50, q95, q99, m, ta, tb = _pair_statistics(xt, st, a, b)
-        for out, value in ((med, q50), (spread, (q95 - q5) / 3.29), (low, q1), (high, q99),
-                           (moved, m), (travel, np.minimum(ta, tb))):
-            out[a, b] = out[b, a] = value
-    return n, med, spread, low, high, moved, travel
+    return PairStatistics(xyz, max_frames).get()
+
+
+class PairStatistics:
+    """:func:`robust_statistics` of a table whose columns change now and then: after
+    :meth:`changed`, :meth:`get` works out again only the pairs with a changed column (the
+    others are what they were, to the bit)."""
+
+    def __init__(self, xyz: np.ndarray, max_frames: int = 1500) -> None:
+        self.xyz = xyz
+        self.step = max(1, -(-len(xyz) // max_frames))
+        self._stats: tuple[np.ndarray, ...] | None = None
+        self._dirty = np.zeros(xyz.shape[1], bool)
+
+    def changed(self, column: int) -> None:
+        """Column ``column`` of the table was written to."""
+        self._dirty[column] = True
+
+    def get(self) -> tuple[np.ndarray, ...]:
+        """(n, median, spread, low, high, turned, travel), each (K, K), the caller's to keep:
+        see :func:`robust_statistics`."""
+        return tuple(a.copy() for a in self._update())
+
+    def _update(self) -> tuple[np.ndarray, ...]:
+        x = self.xyz[::self.step]
+        K = x.shape[1]
+        if self._stats is None:
+            shape = (K, K)
+            self._stats = (np.zeros(shape, np.int64), np.full(shape, np.nan),
+                           np.full(shape, np.nan), np.full(shape, np.nan),
+                           np.full(shape, np.nan), np.zeros(shape), np.zeros(shape))
+            redo = np.ones(K, bool)
+        else:
+            redo = self._dirty
+            if not redo.any():
+                return self._stats
+        self._dirty = np.zeros(K, bool)
+        n, med, spread, low, high, moved, travel = self._stats
+        if len(x) == 0 or K == 0:
+            return self._stats
+        seen = np.isfinite(x).all(axis=2)
+        together = seen.T.astype(np.float64)
+        n[...] = np.rint(together @ together.T).astype(np.int64)
+        # The pairs to work out: a changed column with any other, each pair once, the lower
+        # column first (as a full pass takes them).
+        pairs = np.triu(redo[:, None] | redo[None, :], 1)
+        for out in (med, spread, low, high):
+            out[pairs | pairs.T] = np.nan
+        for out in (moved, travel):
+            out[pairs | pairs.T] = 0.0
+        ia, ib = np.nonzero(pairs & (n > 0))
+        if len(ia) == 0:
+            return self._stats
+        xt, st = _by_marker(x, seen)
+        step = max(1, PAIR_BLOCK // len(x))
+        for s in range(0, len(ia), step):
+            a, b = ia[s:s + step], ib[s:s + step]
+            q1, q5, q50, q95, q99, m, ta, tb = _pair_statistics(xt, st, a, b)
+            for out, value in ((med, q50), (spread, (q95 - q5) / 3.29), (low, q1),
+                               (high, q99), (moved, m), (travel, np.minimum(ta, tb))):
+                out[a, b] = out[b, a] = value
+        return self._stats
 
 
 def pair_row(x: np.ndarray, a: int, rows: np.ndarray) -> tuple[np.ndarray, ...]:

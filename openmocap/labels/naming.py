@@ -24,6 +24,7 @@ from openmocap.labels.fit import (
     AGREE,
     MAX_MISFIT,
     Expectation,
+    PairStatistics,
     candidate_scores,
     choose,
     distance_noise,
@@ -168,17 +169,21 @@ def name_table(
     P = np.full((F, K + n_spare, 3), np.nan)
     owner = np.full((F, K + n_spare), -1, np.int64)
 
+    pair_stats = PairStatistics(P, max_frames=STAT_FRAMES)
+
     def assign(i: int, a: int) -> None:
         fr = frags[i]
         fr.name = a
         P[fr.start:fr.stop, a] = xyz[fr.start:fr.stop, fr.column]
         owner[fr.start:fr.stop, a] = i
+        pair_stats.changed(a)
 
     def unassign(i: int) -> None:
         fr = frags[i]
         mine = owner[fr.start:fr.stop, fr.name] == i
         P[fr.start:fr.stop, fr.name][mine] = np.nan
         owner[fr.start:fr.stop, fr.name][mine] = -1
+        pair_stats.changed(fr.name)
         fr.name = -1
 
     trusted = set()
@@ -212,8 +217,7 @@ def name_table(
         return len(frags) - 1
 
     def expectation() -> Expectation:
-        return Expectation.of_statistics(robust_statistics(P, max_frames=STAT_FRAMES), prior,
-                                         noise_mm=noise)
+        return Expectation.of_statistics(pair_stats.get(), prior, noise_mm=noise)
 
     # The labels' first frames say what the marker set is like before anything else: a
     # pair the tracker swapped soon after (two markers of a foot) is put right first.
