@@ -157,6 +157,7 @@ class Core:
         """
         self.signals = Signals()
         settings = self.settings
+        _check_floors(self.cameras, self.detector_class, settings)
         reconstructor = self.reconstructor_class(self.calibration, settings.reconstruction)
         self.reconstructor = reconstructor
         reconstructor.start(RunContext(
@@ -270,3 +271,16 @@ def warm_up(settings: Settings, cameras: list[Camera] | tuple[Camera, ...] = (),
         core.run([], on_frame)
     except Exception as err:  # the live run meets the same problem and reports it
         log.debug("warm-up stopped: %s", err)
+
+
+def _check_floors(cameras: list[Camera], detector_class: type, settings: Settings) -> None:
+    """Before any frame is read: a take stored as sparse frames (a camera with a ``floor``)
+    cannot be detected at a threshold under ``floor - 1`` (bad input, said once)."""
+    from openmocap.tracking.threshold import ThresholdDetector, check_floor_threshold
+
+    if not issubclass(detector_class, ThresholdDetector):
+        return  # another detector gets the painted images (0 under the floor)
+    for camera in cameras:
+        floor = getattr(camera, "floor", None)
+        if floor is not None:
+            check_floor_threshold(int(settings.detection.threshold), floor, camera.name)

@@ -331,11 +331,11 @@ def write_markers(
     problem = usable(xyz) if usable is not None else None
     if problem is not None and not force:
         raise UnusableResult(f"{problem}; nothing written (--force writes it)")
-    writer = make_writer(fmt, output, names, rate, units, skeleton)
     # The writer flags the filled samples where its format can (C3D: the residual, CSV: a
     # column); the sidecar lists them for every format.
-    sidecar = body_file = None
+    sidecar = body_file = writer = None
     try:
+        writer = make_writer(fmt, output, names, rate, units, skeleton)
         for f in range(len(xyz)):
             writer.write(Markers3D(list(names), xyz[f], residual[f], seen_by[f]),
                          filled=mask[f])
@@ -353,7 +353,12 @@ def write_markers(
                                          poses.markers, poses.tracked)
         writer.close()
     except BaseException:
-        writer.abort()
+        if writer is not None:
+            writer.abort()
+            # Even after an interrupt while the file was being published: a take is
+            # processed again, not repaired.
+            out = Path(output)
+            out.with_name(out.name + ".partial").unlink(missing_ok=True)
         for extra in (sidecar, body_file):
             if extra is not None:
                 extra.unlink(missing_ok=True)

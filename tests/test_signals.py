@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from openmocap.cameras.sparse import SparseReader
 from openmocap.cli import main
 from openmocap.output.trc import read_trc
 from openmocap.synthetic.take import render_take
@@ -102,6 +103,14 @@ def run_capture(take: Path, delay_range: tuple[float, float], rng: random.Random
     return child, delay
 
 
+def stored_frames(path: Path) -> int:
+    """Frames a capture has written so far to a camera's sparse file (0 before its header)."""
+    if not path.is_file() or path.stat().st_size < 16:
+        return 0
+    with SparseReader(path) as reader:
+        return reader.n_frames
+
+
 def assert_finished(take: Path) -> None:
     """The take, its capture.toml and its live TRC are whole, and no partial file is left."""
     summary = tomllib.loads((take / "capture.toml").read_text())
@@ -149,7 +158,7 @@ def test_a_capture_whose_console_pipe_died_still_finishes_its_files(tmp_path: Pa
         os.close(write)
     try:
         deadline = time.monotonic() + 120
-        while not (take / "cam0").is_dir() or len(list((take / "cam0").iterdir())) < 30:
+        while stored_frames(take / "cam0.runs") < 30:
             assert child.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
     finally:

@@ -107,10 +107,12 @@ class CSVWriter(PartialFileWriter):
             raise InputError(self.path, write_problem(err)) from None
         try:
             write_all(self._file, HEADER.encode())
-        except OSError as err:
+        except BaseException as err:  # an interrupt too: no partial file of nothing
             self._file.close()
             self.partial_path.unlink(missing_ok=True)
-            raise InputError(self.path, write_problem(err)) from None
+            if isinstance(err, OSError):
+                raise InputError(self.path, write_problem(err)) from None
+            raise
 
     def write(self, markers: Markers3D, filled: np.ndarray | None = None) -> None:
         if self._file is None:

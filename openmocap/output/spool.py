@@ -156,7 +156,7 @@ class FrameSpool:
         self._file = open_unbuffered(self.path)
         try:
             write_all(self._file, header)
-        except OSError:
+        except BaseException:  # an interrupt too: no spool of nothing
             self._file.close()
             self.path.unlink(missing_ok=True)
             raise

@@ -214,9 +214,11 @@ class TRCWriter(PartialFileWriter):
         try:
             self._file.write(header)
             self._file.flush()
-        except OSError as err:
+        except BaseException as err:  # an interrupt too: no partial file of nothing
             self.abort()
-            raise InputError(self.path, write_problem(err)) from None
+            if isinstance(err, OSError):
+                raise InputError(self.path, write_problem(err)) from None
+            raise
 
     def write(self, markers: Markers3D, filled: np.ndarray | None = None) -> None:
         """Append one frame (TRC has no place for ``filled``: the sidecar lists them)."""

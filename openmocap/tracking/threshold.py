@@ -574,6 +574,15 @@ def blobs_from_runs(
     return POIs(xy, area)
 
 
+def check_floor_threshold(threshold: int, floor: int, camera: str) -> None:
+    """Raise :class:`InputError` when ``threshold`` is under ``floor - 1``: sparse frames at
+    ``floor`` hold no pixel that such a threshold would also keep."""
+    if threshold < floor - 1:
+        raise InputError("threshold", f"{threshold} is under the floor of {camera}'s sparse "
+                         f"frames ({floor}): they hold only pixels >= {floor}, so the lowest "
+                         f"threshold is {floor - 1}")
+
+
 def detect_sparse(
     frame: SparseFrame,
     threshold: int,
@@ -588,10 +597,7 @@ def detect_sparse(
     and :class:`~openmocap.errors.InputError` says so.
     """
     threshold = _check_options(threshold, centroid)
-    if threshold < frame.floor - 1:
-        raise InputError("threshold", f"{threshold} is under the floor of {frame.camera}'s "
-                         f"sparse frames ({frame.floor}): they hold only pixels >= "
-                         f"{frame.floor}, so the lowest threshold is {frame.floor - 1}")
+    check_floor_threshold(threshold, frame.floor, frame.camera)
     runs = np.ascontiguousarray(frame.runs, np.int64).reshape(-1, 3)
     xy, area = _detect_runs(runs, np.ascontiguousarray(frame.values, np.uint8),
                             int(frame.size[0]), threshold, centroid == "weighted",
