@@ -157,15 +157,20 @@ def test_a_capture_whose_console_pipe_died_still_finishes_its_files(tmp_path: Pa
     finally:
         os.close(write)
     try:
-        deadline = time.monotonic() + 120
-        while stored_frames(take / "cam0.runs") < 30:
-            assert child.poll() is None and time.monotonic() < deadline
-            time.sleep(0.1)
-    finally:
-        os.close(read)  # the reader is gone
-    time.sleep(1.0)  # the progress bar writes into the dead pipe meanwhile
-    child.send_signal(signal.SIGINT)
-    assert child.wait(120) == 0
+        try:
+            deadline = time.monotonic() + 120
+            while stored_frames(take / "cam0.runs") < 30:
+                assert child.poll() is None and time.monotonic() < deadline
+                time.sleep(0.1)
+        finally:
+            os.close(read)  # the reader is gone
+        time.sleep(1.0)  # the progress bar writes into the dead pipe meanwhile
+        child.send_signal(signal.SIGINT)
+        assert child.wait(120) == 0
+    finally:  # a failed check must not leave a capture running (it records until killed)
+        if child.poll() is None:
+            child.kill()
+            child.wait()
     assert_finished(take)
 
 
