@@ -38,7 +38,7 @@ import numpy as np
 import tomli_w
 
 from openmocap.cameras.base import Camera
-from openmocap.cameras.sparse import SparseFrame, SparseWriter, check_floor
+from openmocap.cameras.sparse import SparseFrame, SparseWriter, check_floor, runs_of
 from openmocap.cameras.sync import FrameSync, Group, SyncReport
 from openmocap.controllers import begin_live, end_live
 from openmocap.errors import InputError
@@ -402,19 +402,13 @@ class TakeRecorder:
         frame = item.frame
         if frame is None:
             store.add(item.index, np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
-        elif isinstance(frame, SparseFrame) and frame.floor >= self.floor:
-            store.add(item.index, frame.runs, frame.values)
-        elif hasattr(frame, "paint_value"):  # a V100's StripeFrame: runs without values
-            runs = np.asarray(frame.runs)
-            store.add(item.index, runs, np.full(int((runs[:, 2] - runs[:, 1]).sum()),
-                                                frame.paint_value, np.uint8))
-        else:
+            return
+        if not isinstance(frame, SparseFrame) and not hasattr(frame, "paint_value"):
             image = np.asarray(frame.image)
             if image.shape != (record.size[1], record.size[0]) or image.dtype != np.uint8:
                 raise ValueError(f"frame of shape {image.shape} {image.dtype}, expected "
                                  f"{record.size[1]}x{record.size[0]} uint8")
-            sparse = SparseFrame.from_image(item.camera, item.index, 0.0, image, self.floor)
-            store.add(item.index, sparse.runs, sparse.values)
+        store.add(item.index, *runs_of(frame, self.floor))
 
     def close(self) -> RecordingSummary:
         """Write every queued frame, finish the videos and ``take.toml``; returns the summary.

@@ -60,7 +60,7 @@ def convert_take(source: str | Path, output: str | Path, target: str, *,
     import numpy as np
 
     from openmocap.cameras.playback import PlaybackCamera
-    from openmocap.cameras.sparse import SparseWriter, check_floor, default_floor
+    from openmocap.cameras.sparse import SparseWriter, check_floor, default_floor, runs_of
     from openmocap.recording import FRAME_NAME, _png_params, check_take_folder
     from openmocap.settings import Settings
     from openmocap.take import open_take
@@ -116,14 +116,7 @@ def convert_take(source: str | Path, output: str | Path, target: str, *,
                     elif not delivered:
                         missing += 1
                     elif store is not None:
-                        if hasattr(frame, "values") and frame.floor >= floor:
-                            store.add(index, frame.runs, frame.values)
-                        else:
-                            from openmocap.cameras.sparse import SparseFrame
-
-                            sparse = SparseFrame.from_image(name, index, 0.0,
-                                                            np.asarray(frame.image), floor)
-                            store.add(index, sparse.runs, sparse.values)
+                        store.add(index, *runs_of(frame, floor))
                     else:
                         path = partial / name / FRAME_NAME.format(index)
                         if not cv2.imwrite(str(path), np.asarray(frame.image), params):

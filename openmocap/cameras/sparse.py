@@ -104,6 +104,20 @@ class SparseFrame(Frame):
                 f"runs={len(self.runs)}, floor={self.floor})")
 
 
+def runs_of(frame: Frame, floor: int) -> tuple[np.ndarray, np.ndarray]:
+    """``frame``'s runs (n, 3) and values (p,) at ``floor``: a sparse frame's own when it
+    holds them (its floor at least ``floor``), a V100 stripe frame's runs at its paint
+    value, else found in its image."""
+    if isinstance(frame, SparseFrame) and frame.floor >= floor:
+        return frame.runs, frame.values
+    if hasattr(frame, "paint_value"):  # a V100's StripeFrame: runs without values
+        runs = np.asarray(frame.runs)
+        return runs, np.full(int((runs[:, 2] - runs[:, 1]).sum()), frame.paint_value, np.uint8)
+    sparse = SparseFrame.from_image(frame.camera, frame.index, 0.0, np.asarray(frame.image),
+                                    floor)
+    return sparse.runs, sparse.values
+
+
 def paint(runs: np.ndarray, values: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """The (h, w) uint8 image of ``runs`` with ``values`` (0 elsewhere)."""
     w, h = size

@@ -225,9 +225,9 @@ def render_body_take(
     """
     from dataclasses import replace
 
-    from openmocap.synthetic.render import Clutter, RenderStyle
+    from openmocap.synthetic.render import RenderStyle
     from openmocap.synthetic.rig import make_rig
-    from openmocap.synthetic.scene import Scene, _seed, mark_clutter, observe
+    from openmocap.synthetic.scene import Scene, add_clutter, observe
     from openmocap.synthetic.take import _move_into_place, write_scene
 
     out_dir = Path(out_dir)
@@ -250,13 +250,7 @@ def render_body_take(
             views.hidden[k] = hide & views.drawn[k]
             views.drawn[k] &= ~hide
             views.visible[k] &= ~hide
-    clutters = None
-    if clutter:
-        clutters = []
-        for k, camera in enumerate(calibration.cameras):
-            trail = views.pixels[k][views.drawn[k]]
-            clutters.append(Clutter.random(camera.size, _seed(seed, k), trail, style=style))
-        mark_clutter(views, clutters)
+    clutters = add_clutter(views, calibration, seed, style) if clutter else None
     scene = Scene(flight.motion, calibration, views, clutters, style, seed)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))

@@ -234,14 +234,20 @@ def build_scene(
         calibration = make_rig(int(n_cameras), prepared.xyz, seed,
                                marker_diameter=style.marker_diameter)
     views = observe(prepared, calibration, style, occlusion)
-    clutters = None
-    if clutter:
-        clutters = []
-        for k, camera in enumerate(calibration.cameras):
-            trail = views.pixels[k][views.drawn[k]]
-            clutters.append(Clutter.random(camera.size, _seed(seed, k), trail, style=style))
-        mark_clutter(views, clutters)
+    clutters = add_clutter(views, calibration, seed, style) if clutter else None
     return Scene(prepared, calibration, views, clutters, style, seed)
+
+
+def add_clutter(views: Views, calibration: Calibration, seed: int, style: RenderStyle
+                ) -> list[Clutter]:
+    """Each camera's clutter (reflections, hot pixels) away from where its markers pass,
+    marked in ``views`` (:func:`mark_clutter`)."""
+    clutters = []
+    for k, camera in enumerate(calibration.cameras):
+        trail = views.pixels[k][views.drawn[k]]
+        clutters.append(Clutter.random(camera.size, _seed(seed, k), trail, style=style))
+    mark_clutter(views, clutters)
+    return clutters
 
 
 def _seed(seed: int, camera: int) -> int:
